@@ -1,0 +1,146 @@
+"""The `spot-pipeline` command line: parses, calls the runner, prints. Bad input → exit 2."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import traceback
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from spot_pipeline import runner
+from spot_pipeline.dag import load_pipeline
+from spot_pipeline.errors import InputError, StageFailed
+from spot_pipeline.executors import make_executor
+from spot_pipeline.manifest import OUTPUT_DIR
+from spot_pipeline.params import parse_set_options
+from spot_pipeline.viz import merge_recordings
+
+# Developers can run other stage modules (comma-separated import names) instead of the pipeline.
+STAGES_ENV = "SPOT_PIPELINE_STAGES"
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="RGB-D demonstrations → object-centric SE(3) trajectory datasets.")
+console = Console()
+_debug = False
+
+
+def _stage_modules() -> list[str] | None:
+    value = os.environ.get(STAGES_ENV, "").strip()
+    return [m.strip() for m in value.split(",") if m.strip()] if value else None
+
+
+def _plan(folder: Path, cache: Path | None, set_: list[str] | None = None,
+          until: str | None = None) -> runner.Plan:
+    overrides = parse_set_options(set_ or [])
+    return runner.make_plan(folder, cache, overrides, until, _stage_modules())
+
+
+FolderArg = typer.Argument(..., help="Capture folder with a spot.yaml manifest.")
+CacheOpt = typer.Option(None, "--cache", help="Cache folder (default: $SPOT_CACHE or FOLDER/.spot-cache).")
+
+
+@app.command()
+def run(
+    folder: Path = FolderArg,
+    cache: Path | None = CacheOpt,
+    set_: list[str] = typer.Option(None, "--set", help="Override a parameter: STAGE.PARAM=VALUE."),
+    force: list[str] = typer.Option(None, "--force", help="Recompute STAGE and everything after it."),
+    until: str | None = typer.Option(None, "--until", help="Stop after STAGE (and what it needs)."),
+    executor: str = typer.Option("serial", "--executor", help="How missing runs execute."),
+) -> None:
+    """Run every stage that is not cached for every capture in FOLDER."""
+    plan = _plan(folder, cache, set_, until)
+    outcomes = runner.run_plan(plan, make_executor(executor), force or [], console)
+    table = Table("stage", "subject", "status", "seconds", title=f"{plan.folder.name}")
+    for o in outcomes:
+        table.add_row(o.stage, o.subject, o.status, f"{o.wall_s:.2f}" if o.wall_s else "")
+    if outcomes:
+        console.print(table)
+    counts = {s: sum(o.status == s for o in outcomes) for s in ("computed", "cached", "failed", "skipped")}
+    console.print(", ".join(f"{n} {s}" for s, n in counts.items() if n) or "no stages to run")
+    console.print(f"outputs: {plan.folder / OUTPUT_DIR}   cache: {plan.cache.root}")
+    failures = [o for o in outcomes if o.status == "failed"]
+    for o in failures:
+        _report(o.error)
+    if failures:
+        raise typer.Exit(2 if all(isinstance(o.error, InputError) for o in failures) else 1)
+
+
+def _report(error: BaseException | None) -> None:
+    if _debug and error is not None:
+        traceback.print_exception(error)
+    sys.stderr.write(f"error: {error}\n")
+
+
+@app.command()
+def status(
+    folder: Path = FolderArg, cache: Path | None = CacheOpt,
+    set_: list[str] = typer.Option(None, "--set", help="Parameter overrides to compare against."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
+    """Each stage per capture: cached, stale (with what changed) or missing."""
+    rows = runner.plan_status(_plan(folder, cache, set_))
+    if as_json:
+        print(json.dumps([dataclasses.asdict(r) for r in rows], indent=2))
+        return
+    table = Table("stage", "subject", "state", "why", "key")
+    for r in rows:
+        colour = {"cached": "green", "stale": "yellow", "missing": "red"}[r.state]
+        table.add_row(r.stage, r.subject, f"[{colour}]{r.state}", ", ".join(r.reasons), r.key[:12])
+    console.print(table if rows else "no stages built yet")
+
+
+@app.command()
+def stages() -> None:
+    """The DAG: each stage with its scope, inputs, version and parameters."""
+    table = Table("stage", "runs per", "reads", "version", "parameters (defaults)")
+    for s in load_pipeline(_stage_modules()):
+        params = ", ".join(f"{k}={v!r}" for k, v in dataclasses.asdict(s.default_params()).items())
+        table.add_row(s.name, s.scope, ", ".join(s.upstream) or ("raw input" if s.reads_raw else "-"),
+                      s.version, params)
+    console.print(table if table.row_count else "no stages built yet")
+
+
+@app.command()
+def inspect(
+    folder: Path = FolderArg, cache: Path | None = CacheOpt,
+    stage: str | None = typer.Option(None, "--stage", help="Only this stage's recordings."),
+    save: Path | None = typer.Option(None, "--save", help="Write the merged recording here (.rrd)."),
+    spawn: bool = typer.Option(False, "--spawn", help="Open the merged recording in a Rerun viewer."),
+) -> None:
+    """Merge the Rerun recordings of FOLDER's cached stage runs into one view."""
+    plan = _plan(folder, cache)
+    if stage is not None and stage not in {n.stage.name for n in plan.nodes}:
+        raise InputError(None, f"--stage {stage}: no such stage in this folder's pipeline")
+    paths = runner.recordings(plan, stage)
+    if not paths:
+        raise InputError(folder, "nothing recorded yet: run `spot-pipeline run` first")
+    if save is None and not spawn:
+        save = plan.folder / OUTPUT_DIR / "recording.rrd"
+    if save is not None:
+        save.parent.mkdir(parents=True, exist_ok=True)
+    chunks = merge_recordings(paths, save, spawn)
+    console.print(f"{len(paths)} recordings, {chunks} chunks" + (f" → {save}" if save else ""))
+
+
+def main() -> None:
+    """Console entry point: one clear line and exit code 2 for bad input (tracebacks with --debug)."""
+    global _debug
+    _debug = "--debug" in sys.argv
+    sys.argv = [a for a in sys.argv if a != "--debug"]
+    try:
+        app()
+    except InputError as exc:
+        if _debug:
+            raise
+        sys.stderr.write(f"error: {exc}\n")
+        sys.exit(2)
+    except StageFailed as exc:
+        _report(exc)
+        sys.exit(1)

@@ -1,0 +1,1 @@
+"""The DAG stages, one module each."""

@@ -1,0 +1,75 @@
+"""Shared fixtures: tiny capture folders made on the fly, and the engine's test stages."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+TESTS_DIR = Path(__file__).parent
+sys.path.insert(0, str(TESTS_DIR))
+
+ENGINE_STAGES = ["engine_stages.frames", "engine_stages.size", "engine_stages.combine",
+                 "engine_stages.total"]
+
+
+def write_folder_capture(path: Path, n_frames: int, seed: int, size=(8, 6)) -> Path:
+    """A plain-folder RGB-D capture (rgb/, depth/, intrinsics.json) with random content."""
+    rng = np.random.default_rng(seed)
+    (path / "rgb").mkdir(parents=True)
+    (path / "depth").mkdir()
+    w, h = size
+    for i in range(n_frames):
+        cv2.imwrite(str(path / "rgb" / f"{i:06d}.png"), rng.integers(0, 255, (h, w, 3), np.uint8))
+        cv2.imwrite(str(path / "depth" / f"{i:06d}.png"), rng.integers(300, 900, (h, w), np.uint16))
+    K = [[10.0, 0, w / 2], [0, 10.0, h / 2], [0, 0, 1]]
+    (path / "intrinsics.json").write_text(json.dumps(
+        {"K": K, "width": w, "height": h, "depth_scale": 0.001, "fps": 30}))
+    return path
+
+
+def write_manifest(folder: Path, **extra) -> None:
+    """A spot.yaml with a mesh-given source and a scanned target."""
+    lines = [
+        "task: test-task",
+        "description: move the box onto the scanned thing",
+        "objects:",
+        "  source: {name: box, mesh: meshes/box.ply, units: m}",
+        "  target: {name: thing, scan: scans/thing_scan}",
+    ]
+    lines += [f"{k}: {v}" for k, v in extra.items()]
+    (folder / "spot.yaml").write_text("\n".join(lines) + "\n")
+
+
+def make_capture_folder(folder: Path) -> Path:
+    """Two demos, one object scan and one mesh, with a manifest."""
+    write_folder_capture(folder / "demos" / "demo_a", 5, seed=1)
+    write_folder_capture(folder / "demos" / "demo_b", 4, seed=2)
+    write_folder_capture(folder / "scans" / "thing_scan", 3, seed=3)
+    (folder / "meshes").mkdir(parents=True)
+    trimesh.creation.box((0.1, 0.2, 0.3)).export(folder / "meshes" / "box.ply")
+    write_manifest(folder)
+    return folder
+
+
+@pytest.fixture
+def capture_folder(tmp_path: Path) -> Path:
+    """A fresh capture folder per test."""
+    return make_capture_folder(tmp_path / "captures")
+
+
+@pytest.fixture
+def engine_env(monkeypatch) -> dict[str, str]:
+    """Environment for CLI subprocesses that run the engine's test stages."""
+    monkeypatch.delenv("SPOT_CACHE", raising=False)
+    env = dict(os.environ)
+    env["SPOT_PIPELINE_STAGES"] = ",".join(ENGINE_STAGES)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS_DIR), env.get("PYTHONPATH", "")])
+    env.pop("SPOT_CACHE", None)
+    return env

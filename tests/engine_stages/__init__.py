@@ -1,0 +1,1 @@
+"""Small stages used to prove the engine (cache, runner, CLI) before the real stages exist."""
