@@ -15,7 +15,7 @@ from rich.table import Table
 
 from spot_pipeline import runner
 from spot_pipeline.dag import load_pipeline
-from spot_pipeline.errors import InputError, StageFailed
+from spot_pipeline.errors import InputError, StageError
 from spot_pipeline.executors import make_executor
 from spot_pipeline.manifest import OUTPUT_DIR
 from spot_pipeline.params import parse_set_options
@@ -129,6 +129,26 @@ def inspect(
     console.print(f"{len(paths)} recordings, {chunks} chunks" + (f" → {save}" if save else ""))
 
 
+BENCHMARKS = ("cache",)
+
+
+@app.command()
+def bench(
+    name: str = typer.Argument("cache", help=f"Which benchmark: {', '.join(BENCHMARKS)}."),
+    out: Path | None = typer.Option(None, "--out", help="Also write the JSON result here."),
+) -> None:
+    """Run a benchmark and print its JSON result."""
+    if name not in BENCHMARKS:
+        raise InputError(None, f"bench {name}: unknown benchmark (known: {', '.join(BENCHMARKS)})")
+    from spot_pipeline.bench.cache import bench_cache
+
+    result = bench_cache()
+    text = json.dumps(result, indent=2)
+    if out is not None:
+        out.write_text(text + "\n")
+    print(text)
+
+
 def main() -> None:
     """Console entry point: one clear line and exit code 2 for bad input (tracebacks with --debug)."""
     global _debug
@@ -141,6 +161,6 @@ def main() -> None:
             raise
         sys.stderr.write(f"error: {exc}\n")
         sys.exit(2)
-    except StageFailed as exc:
+    except StageError as exc:
         _report(exc)
         sys.exit(1)

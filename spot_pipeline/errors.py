@@ -14,7 +14,7 @@ class InputError(Exception):
         super().__init__(f"{self.path}: {problem}" if self.path else problem)
 
 
-class StageFailed(Exception):
+class StageError(Exception):
     """A stage raised an unexpected error; carries which stage and subject."""
 
     def __init__(self, stage: str, subject: str, cause: BaseException) -> None:

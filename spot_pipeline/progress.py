@@ -47,7 +47,7 @@ def make_progress(console: Console | None = None) -> Progress:
         RateColumn(),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
-        console=console,
+        console=console or Console(stderr=True),
         transient=False,
     )
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -24,7 +25,7 @@ from spot_pipeline.cache import (
     diff_payloads,
 )
 from spot_pipeline.dag import Node, load_pipeline, resolve
-from spot_pipeline.errors import InputError, StageFailed
+from spot_pipeline.errors import InputError, StageError
 from spot_pipeline.executors import Executor, Job, SerialExecutor
 from spot_pipeline.hashing import directory_digests
 from spot_pipeline.manifest import OUTPUT_DIR as PUBLISH_DIR
@@ -113,10 +114,9 @@ class _PeakMemory:
     """Peak resident memory of this process while a stage runs (Linux: reset VmHWM first)."""
 
     def __enter__(self) -> _PeakMemory:
-        try:
+        # Without this reset (non-Linux), the peak covers the whole process so far.
+        with contextlib.suppress(OSError):
             Path("/proc/self/clear_refs").write_text("5")
-        except OSError:
-            pass  # the peak then covers the whole process so far
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -243,7 +243,7 @@ def run_plan(
                 except InputError:
                     raise
                 except Exception as exc:
-                    raise StageFailed(node.stage.name, node.subject, exc) from exc
+                    raise StageError(node.stage.name, node.subject, exc) from exc
                 finally:
                     display.update(row, total=display.tasks[row].total or 1,
                                    completed=display.tasks[row].total or 1)

@@ -1,0 +1,1 @@
+"""Benchmarks (`spot-pipeline bench …`): JSON results, not timed tests."""

@@ -1,0 +1,1 @@
+"""Two small stages with real image work, to measure the engine's own overhead and caching."""
