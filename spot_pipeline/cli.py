@@ -24,8 +24,12 @@ from spot_pipeline.viz import merge_recordings
 # Developers can run other stage modules (comma-separated import names) instead of the pipeline.
 STAGES_ENV = "SPOT_PIPELINE_STAGES"
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="RGB-D demonstrations → object-centric SE(3) trajectory datasets.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="RGB-D demonstrations → object-centric SE(3) trajectory datasets.",
+)
 console = Console()
 _debug = False
 
@@ -35,8 +39,9 @@ def _stage_modules() -> list[str] | None:
     return [m.strip() for m in value.split(",") if m.strip()] if value else None
 
 
-def _plan(folder: Path, cache: Path | None, set_: list[str] | None = None,
-          until: str | None = None) -> runner.Plan:
+def _plan(
+    folder: Path, cache: Path | None, set_: list[str] | None = None, until: str | None = None
+) -> runner.Plan:
     overrides = parse_set_options(set_ or [])
     return runner.make_plan(folder, cache, overrides, until, _stage_modules())
 
@@ -80,7 +85,8 @@ def _report(error: BaseException | None) -> None:
 
 @app.command()
 def status(
-    folder: Path = FolderArg, cache: Path | None = CacheOpt,
+    folder: Path = FolderArg,
+    cache: Path | None = CacheOpt,
     set_: list[str] = typer.Option(None, "--set", help="Parameter overrides to compare against."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ) -> None:
@@ -102,14 +108,16 @@ def stages() -> None:
     table = Table("stage", "runs per", "reads", "version", "parameters (defaults)")
     for s in load_pipeline(_stage_modules()):
         params = ", ".join(f"{k}={v!r}" for k, v in dataclasses.asdict(s.default_params()).items())
-        table.add_row(s.name, s.scope, ", ".join(s.upstream) or ("raw input" if s.reads_raw else "-"),
-                      s.version, params)
+        table.add_row(
+            s.name, s.scope, ", ".join(s.upstream) or ("raw input" if s.reads_raw else "-"), s.version, params
+        )
     console.print(table if table.row_count else "no stages built yet")
 
 
 @app.command()
 def inspect(
-    folder: Path = FolderArg, cache: Path | None = CacheOpt,
+    folder: Path = FolderArg,
+    cache: Path | None = CacheOpt,
     stage: str | None = typer.Option(None, "--stage", help="Only this stage's recordings."),
     save: Path | None = typer.Option(None, "--save", help="Write the merged recording here (.rrd)."),
     spawn: bool = typer.Option(False, "--spawn", help="Open the merged recording in a Rerun viewer."),

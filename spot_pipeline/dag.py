@@ -82,8 +82,9 @@ def _raw_inputs(stage: Stage, manifest: Manifest, subject: str) -> tuple[Path, .
     return ()
 
 
-def _link(stage: Stage, subject: str, up: Stage, nodes: Mapping[str, dict[str, Node]],
-          manifest: Manifest) -> Node | dict[str, Node] | None:
+def _link(
+    stage: Stage, subject: str, up: Stage, nodes: Mapping[str, dict[str, Node]], manifest: Manifest
+) -> Node | dict[str, Node] | None:
     """The upstream node(s) that a node reads from stage `up`, by the two scopes."""
     of_up = nodes[up.name]
     if stage.scope == up.scope and stage.scope != "dataset":
@@ -97,8 +98,11 @@ def _link(stage: Stage, subject: str, up: Stage, nodes: Mapping[str, dict[str, N
 
 
 def resolve(
-    manifest: Manifest, stages: Sequence[Stage], hasher: ContentHasher,
-    overrides: Mapping[str, Mapping[str, Any]] | None = None, until: str | None = None,
+    manifest: Manifest,
+    stages: Sequence[Stage],
+    hasher: ContentHasher,
+    overrides: Mapping[str, Mapping[str, Any]] | None = None,
+    until: str | None = None,
 ) -> list[Node]:
     """All nodes for the folder in dependency order, each with its params and cache key."""
     by_name = {s.name: s for s in stages}
@@ -145,8 +149,9 @@ def _payload(node: Node, hasher: ContentHasher, libraries: dict[str, str]) -> di
     }
 
 
-def _override_layers(manifest: Manifest, cli: Mapping[str, Mapping[str, Any]],
-                     by_name: Mapping[str, Stage]) -> dict[str, list]:
+def _override_layers(
+    manifest: Manifest, cli: Mapping[str, Mapping[str, Any]], by_name: Mapping[str, Stage]
+) -> dict[str, list]:
     layers: dict[str, list] = {}
     for source, overrides in ((str(manifest.path), manifest.params), ("--set", cli)):
         for stage_name, values in overrides.items():

@@ -108,9 +108,7 @@ def interpolate(X_a: np.ndarray, X_b: np.ndarray, alpha: float | np.ndarray) -> 
     return out[0] if np.ndim(alpha) == 0 else out
 
 
-def interpolate_trajectory(
-    times: np.ndarray, poses: np.ndarray, query_times: np.ndarray
-) -> np.ndarray:
+def interpolate_trajectory(times: np.ndarray, poses: np.ndarray, query_times: np.ndarray) -> np.ndarray:
     """Resample poses (N, 4, 4) known at increasing times (N,) at query_times (M,), clamped."""
     times = np.asarray(times, dtype=np.float64)
     query = np.clip(np.asarray(query_times, dtype=np.float64), times[0], times[-1])

@@ -141,13 +141,15 @@ def parse_manifest(raw: Any, folder: Path, path: Path) -> Manifest:
         raise fail("objects", "source and target need different names")
 
     scan_ids = {o.scan for o in objects.values() if o.scan}
-    captures = {cid: Capture(cid, on_disk[cid], detect_format(on_disk[cid]), "scan")
-                for cid in sorted(scan_ids)}
+    captures = {
+        cid: Capture(cid, on_disk[cid], detect_format(on_disk[cid]), "scan") for cid in sorted(scan_ids)
+    }
     for capture_path in _resolve_demos(raw.get("demos"), folder, on_disk, fail):
         if capture_path.name in scan_ids:
             continue
-        captures.setdefault(capture_path.name, Capture(
-            capture_path.name, capture_path, detect_format(capture_path), "demo"))
+        captures.setdefault(
+            capture_path.name, Capture(capture_path.name, capture_path, detect_format(capture_path), "demo")
+        )
     captures = dict(sorted(captures.items()))
 
     params = raw.get("params") or {}
@@ -198,8 +200,9 @@ def _parse_prompt(prompt, key: str, fail) -> dict[str, list[float]]:
         raise fail(key, "must be {box: [x0, y0, x1, y1]} or {point: [u, v]}")
     kind, values = next(iter(prompt.items()))
     size = 4 if kind == "box" else 2
-    if not (isinstance(values, list) and len(values) == size
-            and all(isinstance(v, (int, float)) for v in values)):
+    if not (
+        isinstance(values, list) and len(values) == size and all(isinstance(v, (int, float)) for v in values)
+    ):
         raise fail(f"{key}.{kind}", f"must be a list of {size} numbers")
     if kind == "box" and not (values[0] < values[2] and values[1] < values[3]):
         raise fail(f"{key}.box", "must satisfy x0 < x1 and y0 < y1")

@@ -63,7 +63,10 @@ def reporting_to(progress: Progress, task_id: int) -> Iterator[None]:
 
 
 def track(
-    items: Iterable[T], total: int | None = None, unit: str = "frames", description: str | None = None,
+    items: Iterable[T],
+    total: int | None = None,
+    unit: str = "frames",
+    description: str | None = None,
 ) -> Iterator[T]:
     """Iterate items while reporting progress to the runner's display (or a display of its own)."""
     if total is None and hasattr(items, "__len__"):

@@ -60,8 +60,11 @@ class Plan:
 
 
 def make_plan(
-    folder: str | Path, cache_dir: Path | None = None, overrides: dict | None = None,
-    until: str | None = None, stages: Sequence[str | ModuleType] | None = None,
+    folder: str | Path,
+    cache_dir: Path | None = None,
+    overrides: dict | None = None,
+    until: str | None = None,
+    stages: Sequence[str | ModuleType] | None = None,
 ) -> Plan:
     """Read the manifest, resolve the DAG and compute every key (nothing runs)."""
     folder = Path(folder).absolute()
@@ -96,8 +99,9 @@ class NodeStatus:
 
 
 def _artifact(cache: Cache, node: Node) -> Artifact:
-    return Artifact(node.stage.name, node.subject, node.key,
-                    cache.entry_dir(node.stage.name, node.key) / OUTPUT_DIR)
+    return Artifact(
+        node.stage.name, node.subject, node.key, cache.entry_dir(node.stage.name, node.key) / OUTPUT_DIR
+    )
 
 
 def _inputs(cache: Cache, node: Node) -> Inputs:
@@ -212,7 +216,9 @@ def forced_nodes(plan: Plan, force: Sequence[str]) -> set[str]:
 
 
 def run_plan(
-    plan: Plan, executor: Executor | None = None, force: Sequence[str] = (),
+    plan: Plan,
+    executor: Executor | None = None,
+    force: Sequence[str] = (),
     console: Console | None = None,
 ) -> list[Outcome]:
     """Run every node that is not cached (and every forced one), showing progress."""
@@ -245,22 +251,25 @@ def run_plan(
                 except Exception as exc:
                     raise StageError(node.stage.name, node.subject, exc) from exc
                 finally:
-                    display.update(row, total=display.tasks[row].total or 1,
-                                   completed=display.tasks[row].total or 1)
+                    display.update(
+                        row, total=display.tasks[row].total or 1, completed=display.tasks[row].total or 1
+                    )
                     display.advance(overall)
-                outcomes[node.id] = Outcome(node.stage.name, node.subject, node.key, status,
-                                            time.perf_counter() - start)
+                outcomes[node.id] = Outcome(
+                    node.stage.name, node.subject, node.key, status, time.perf_counter() - start
+                )
                 return status
+
             return fn
 
-        jobs = [Job(n.id, tuple(u.id for u in n.upstream_nodes() if u in todo), job_fn(n))
-                for n in todo]
+        jobs = [Job(n.id, tuple(u.id for u in n.upstream_nodes() if u in todo), job_fn(n)) for n in todo]
         results = executor.execute(jobs)
     for node in todo:
         result = results[node.id]
         if result.status != "ok":
-            outcomes[node.id] = Outcome(node.stage.name, node.subject, node.key, result.status,
-                                        error=result.error)
+            outcomes[node.id] = Outcome(
+                node.stage.name, node.subject, node.key, result.status, error=result.error
+            )
     return [outcomes[n.id] for n in plan.nodes]
 
 

@@ -59,15 +59,26 @@ def log_pose(rec: StageRecording, entity: str, X: np.ndarray, static: bool = Fal
 
 
 def log_camera(
-    rec: StageRecording, entity: str, K: np.ndarray, width: int, height: int,
-    X_WC: np.ndarray | None = None, static: bool = False,
+    rec: StageRecording,
+    entity: str,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    X_WC: np.ndarray | None = None,
+    static: bool = False,
 ) -> None:
     """Log a pinhole camera with OpenCV axes, and its camera-to-world pose when given."""
     if X_WC is not None:
         log_pose(rec, entity, X_WC, static=static)
-    rec.log(entity, rr.Pinhole(image_from_camera=np.asarray(K, dtype=np.float64),
-                               resolution=[int(width), int(height)],
-                               camera_xyz=rr.ViewCoordinates.RDF), static=static)
+    rec.log(
+        entity,
+        rr.Pinhole(
+            image_from_camera=np.asarray(K, dtype=np.float64),
+            resolution=[int(width), int(height)],
+            camera_xyz=rr.ViewCoordinates.RDF,
+        ),
+        static=static,
+    )
 
 
 def log_image(rec: StageRecording, entity: str, rgb: np.ndarray, jpeg_quality: int | None = 85) -> None:
@@ -88,27 +99,48 @@ def log_mask(rec: StageRecording, entity: str, mask: np.ndarray, label: int = 1)
 
 def log_boxes(rec: StageRecording, entity: str, boxes_xyxy: np.ndarray, labels: list[str]) -> None:
     """Log 2D boxes (N, 4) as x0, y0, x1, y1 pixels with labels."""
-    rec.log(entity, rr.Boxes2D(array=np.asarray(boxes_xyxy, dtype=np.float32).reshape(-1, 4),
-                               array_format=rr.Box2DFormat.XYXY, labels=labels))
+    rec.log(
+        entity,
+        rr.Boxes2D(
+            array=np.asarray(boxes_xyxy, dtype=np.float32).reshape(-1, 4),
+            array_format=rr.Box2DFormat.XYXY,
+            labels=labels,
+        ),
+    )
 
 
 def log_mesh(
-    rec: StageRecording, entity: str, vertices: np.ndarray, faces: np.ndarray,
-    colors: np.ndarray | None = None, static: bool = True,
+    rec: StageRecording,
+    entity: str,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    colors: np.ndarray | None = None,
+    static: bool = True,
 ) -> None:
     """Log a triangle mesh (V, 3) / (F, 3) with optional per-vertex colours (V, 3|4) uint8."""
-    rec.log(entity, rr.Mesh3D(vertex_positions=np.asarray(vertices, dtype=np.float32),
-                              triangle_indices=np.asarray(faces, dtype=np.uint32),
-                              vertex_colors=colors), static=static)
+    rec.log(
+        entity,
+        rr.Mesh3D(
+            vertex_positions=np.asarray(vertices, dtype=np.float32),
+            triangle_indices=np.asarray(faces, dtype=np.uint32),
+            vertex_colors=colors,
+        ),
+        static=static,
+    )
 
 
 def log_points(
-    rec: StageRecording, entity: str, points: np.ndarray, colors: np.ndarray | None = None,
-    radius: float = 0.002, static: bool = False,
+    rec: StageRecording,
+    entity: str,
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    radius: float = 0.002,
+    static: bool = False,
 ) -> None:
     """Log a 3D point cloud (N, 3) in metres."""
-    rec.log(entity, rr.Points3D(np.asarray(points, dtype=np.float32), colors=colors,
-                                radii=radius), static=static)
+    rec.log(
+        entity, rr.Points3D(np.asarray(points, dtype=np.float32), colors=colors, radii=radius), static=static
+    )
 
 
 def log_trajectory(rec: StageRecording, entity: str, positions: np.ndarray, static: bool = True) -> None:
@@ -132,8 +164,9 @@ def merge_recordings(paths: list[Path], out: Path | None = None, spawn: bool = F
 
     chunks = [c for p in paths for c in RrdReader(p).stream() if c.entity_path != "/__properties"]
     if out is not None:
-        ChunkStore.from_chunks(chunks).write_rrd(out, application_id=APPLICATION_ID,
-                                                 recording_id=RECORDING_ID)
+        ChunkStore.from_chunks(chunks).write_rrd(
+            out, application_id=APPLICATION_ID, recording_id=RECORDING_ID
+        )
     if spawn:
         stream = rr.RecordingStream(APPLICATION_ID, recording_id=RECORDING_ID)
         stream.spawn()

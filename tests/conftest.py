@@ -15,8 +15,7 @@ import trimesh
 TESTS_DIR = Path(__file__).parent
 sys.path.insert(0, str(TESTS_DIR))
 
-ENGINE_STAGES = ["engine_stages.frames", "engine_stages.size", "engine_stages.combine",
-                 "engine_stages.total"]
+ENGINE_STAGES = ["engine_stages.frames", "engine_stages.size", "engine_stages.combine", "engine_stages.total"]
 
 
 def write_folder_capture(path: Path, n_frames: int, seed: int, size=(8, 6)) -> Path:
@@ -29,8 +28,9 @@ def write_folder_capture(path: Path, n_frames: int, seed: int, size=(8, 6)) -> P
         cv2.imwrite(str(path / "rgb" / f"{i:06d}.png"), rng.integers(0, 255, (h, w, 3), np.uint8))
         cv2.imwrite(str(path / "depth" / f"{i:06d}.png"), rng.integers(300, 900, (h, w), np.uint16))
     K = [[10.0, 0, w / 2], [0, 10.0, h / 2], [0, 0, 1]]
-    (path / "intrinsics.json").write_text(json.dumps(
-        {"K": K, "width": w, "height": h, "depth_scale": 0.001, "fps": 30}))
+    (path / "intrinsics.json").write_text(
+        json.dumps({"K": K, "width": w, "height": h, "depth_scale": 0.001, "fps": 30})
+    )
     return path
 
 

@@ -17,8 +17,7 @@ CLI = [sys.executable, "-m", "spot_pipeline"]
 
 
 def spot(*args, env, timeout=120, check=True) -> subprocess.CompletedProcess:
-    result = subprocess.run([*CLI, *map(str, args)], env=env, capture_output=True, text=True,
-                            timeout=timeout)
+    result = subprocess.run([*CLI, *map(str, args)], env=env, capture_output=True, text=True, timeout=timeout)
     if check and result.returncode != 0:
         raise AssertionError(f"exit {result.returncode}: {result.stdout}\n{result.stderr}")
     return result
@@ -35,14 +34,17 @@ def error_line(result) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize("case, expected", [
-    ("missing", "folder does not exist"),
-    ("no_manifest", "no spot.yaml manifest"),
-    ("bad_yaml", "not valid YAML at line"),
-    ("bad_key", "objects.source.units: must be one of m, cm, mm"),
-    ("missing_mesh", "objects.source.mesh: file meshes/nope.obj not found"),
-    ("unknown_param", "combine.nosuch: unknown parameter"),
-])
+@pytest.mark.parametrize(
+    "case, expected",
+    [
+        ("missing", "folder does not exist"),
+        ("no_manifest", "no spot.yaml manifest"),
+        ("bad_yaml", "not valid YAML at line"),
+        ("bad_key", "objects.source.units: must be one of m, cm, mm"),
+        ("missing_mesh", "objects.source.mesh: file meshes/nope.obj not found"),
+        ("unknown_param", "combine.nosuch: unknown parameter"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_2(capture_folder, engine_env, case, expected):
     folder = capture_folder
     manifest = folder / "spot.yaml"
@@ -70,8 +72,11 @@ def test_bad_input_is_one_line_and_exit_2(capture_folder, engine_env, case, expe
 def test_bad_capture_reported_without_losing_cache(capture_folder, engine_env):
     spot("run", capture_folder, env=engine_env)
     cache = capture_folder / ".spot-cache"
-    before = {p: p.stat().st_mtime_ns for p in cache.rglob("*") if p.is_file()
-              and "index" not in p.parts and p.name != "raw-hashes.json" and "locks" not in p.parts}
+    before = {
+        p: p.stat().st_mtime_ns
+        for p in cache.rglob("*")
+        if p.is_file() and "index" not in p.parts and p.name != "raw-hashes.json" and "locks" not in p.parts
+    }
     (capture_folder / "meshes" / "box.ply").write_bytes(b"garbage")
     result = spot("run", capture_folder, env=engine_env, check=False)
     assert result.returncode == 1
@@ -91,8 +96,9 @@ def test_cli_run_status_stages_and_inspect(capture_folder, engine_env, tmp_path)
     spot("run", capture_folder, env=engine_env)
     status = json.loads(spot("status", capture_folder, "--json", env=engine_env).stdout)
     assert {r["state"] for r in status} == {"cached"}
-    status = json.loads(spot("status", capture_folder, "--json", "--set", "frames.gain=2",
-                             env=engine_env).stdout)
+    status = json.loads(
+        spot("status", capture_folder, "--json", "--set", "frames.gain=2", env=engine_env).stdout
+    )
     stale = {f"{r['stage']}/{r['subject']}": r["reasons"] for r in status if r["state"] == "stale"}
     assert stale["frames/demo_a"] == ["params.gain"]
     assert stale["combine/demo_a"] == ["upstream.frames", "upstream.size.thing"]
@@ -115,8 +121,12 @@ def test_cli_run_status_stages_and_inspect(capture_folder, engine_env, tmp_path)
 
 def test_sigkill_mid_stage_leaves_no_entry(capture_folder, engine_env):
     cache = capture_folder / ".spot-cache"
-    proc = subprocess.Popen([*CLI, "run", str(capture_folder), "--set", "combine.sleep_s=30"],
-                            env=engine_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [*CLI, "run", str(capture_folder), "--set", "combine.sleep_s=30"],
+        env=engine_env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 60
     # Wait until the combine stage is running: sizes are done and a staging folder exists.
     while time.time() < deadline:
@@ -136,8 +146,10 @@ def test_sigkill_mid_stage_leaves_no_entry(capture_folder, engine_env):
 
 def test_two_concurrent_runs_make_one_entry_per_key(capture_folder, engine_env):
     cmd = [*CLI, "run", str(capture_folder), "--set", "combine.sleep_s=1"]
-    procs = [subprocess.Popen(cmd, env=engine_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True) for _ in range(2)]
+    procs = [
+        subprocess.Popen(cmd, env=engine_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
     results = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), results
     cache = capture_folder / ".spot-cache"
@@ -152,8 +164,6 @@ def test_two_concurrent_runs_make_one_entry_per_key(capture_folder, engine_env):
     spot("run", capture_folder, "--set", "combine.sleep_s=1", env=env)
     other = capture_folder.parent / "other-cache"
     for stage in ("frames", "size", "combine", "total"):
-        digests = [json.loads((e / "manifest.json").read_text())["outputs"]
-                   for e in entries(cache, stage)]
-        again = [json.loads((e / "manifest.json").read_text())["outputs"]
-                 for e in entries(other, stage)]
+        digests = [json.loads((e / "manifest.json").read_text())["outputs"] for e in entries(cache, stage)]
+        again = [json.loads((e / "manifest.json").read_text())["outputs"] for e in entries(other, stage)]
         assert digests == again

@@ -66,8 +66,9 @@ def test_6d_projects_noisy_input_to_rotation():
 
 
 @settings(max_examples=60, deadline=None)
-@given(quats, st.floats(0.0, np.pi - 1e-3), st.tuples(unit, unit, unit).filter(
-    lambda a: np.linalg.norm(a) > 0.1))
+@given(
+    quats, st.floats(0.0, np.pi - 1e-3), st.tuples(unit, unit, unit).filter(lambda a: np.linalg.norm(a) > 0.1)
+)
 def test_geodesic_distance_equals_applied_angle(q, angle, axis):
     R = Rotation.from_quat(np.array(q) / np.linalg.norm(q)).as_matrix()
     delta = Rotation.from_rotvec(np.array(axis) / np.linalg.norm(axis) * angle).as_matrix()
@@ -89,8 +90,9 @@ def test_interpolation_splits_the_geodesic(q1, t1, q2, t2, alpha):
 
 def test_interpolate_trajectory_hits_samples_and_midpoints():
     times = np.array([0.0, 1.0, 2.0])
-    poses = np.stack([g.make_pose(Rotation.from_rotvec([0, 0, a]).as_matrix(), [a, 0, 0])
-                      for a in (0.0, 0.5, 1.0)])
+    poses = np.stack(
+        [g.make_pose(Rotation.from_rotvec([0, 0, a]).as_matrix(), [a, 0, 0]) for a in (0.0, 0.5, 1.0)]
+    )
     out = g.interpolate_trajectory(times, poses, np.array([0.0, 0.5, 2.0, 3.0]))
     assert np.allclose(out[0], poses[0]) and np.allclose(out[2], poses[2])
     assert np.isclose(g.rotation_distance(np.eye(3), out[1, :3, :3]), 0.25)

@@ -30,17 +30,25 @@ def test_demo_globs_select_captures(capture_folder):
         load_manifest(capture_folder)
 
 
-@pytest.mark.parametrize("edit, message", [
-    (("task: test-task", "task: ''"), "task: required"),
-    (("objects:", "things: 1\nobjects:"), "things: unknown key"),
-    (("source: {name: box,", "source: {name: box, colour: red,"), "objects.source.colour: unknown key"),
-    (("target: {name: thing, scan: scans/thing_scan}", "target: {name: box, scan: scans/thing_scan}"),
-     "objects: source and target need different names"),
-    (("scans/thing_scan}", "scans/missing}"), "objects.target.scan: scans/missing not found"),
-    (("units: m}", "units: m, prompt: {box: [5, 5, 1, 1]}}"), "objects.source.prompt.box: must satisfy"),
-    (("units: m}", "units: m, prompt: {point: [1]}}"), "objects.source.prompt.point: must be a list of 2"),
-    (("meshes/box.ply", "meshes/box.xyz"), "objects.source.mesh: unsupported mesh type"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (("task: test-task", "task: ''"), "task: required"),
+        (("objects:", "things: 1\nobjects:"), "things: unknown key"),
+        (("source: {name: box,", "source: {name: box, colour: red,"), "objects.source.colour: unknown key"),
+        (
+            ("target: {name: thing, scan: scans/thing_scan}", "target: {name: box, scan: scans/thing_scan}"),
+            "objects: source and target need different names",
+        ),
+        (("scans/thing_scan}", "scans/missing}"), "objects.target.scan: scans/missing not found"),
+        (("units: m}", "units: m, prompt: {box: [5, 5, 1, 1]}}"), "objects.source.prompt.box: must satisfy"),
+        (
+            ("units: m}", "units: m, prompt: {point: [1]}}"),
+            "objects.source.prompt.point: must be a list of 2",
+        ),
+        (("meshes/box.ply", "meshes/box.xyz"), "objects.source.mesh: unsupported mesh type"),
+    ],
+)
 def test_manifest_errors_name_the_key(capture_folder, edit, message):
     path = capture_folder / "spot.yaml"
     path.write_text(path.read_text().replace(*edit))
@@ -68,20 +76,25 @@ class _Params:
 
 
 def test_param_overrides_are_typed():
-    layers = [("spot.yaml", {"iters": 5, "step": 1}), ("--set", parse_set_options(
-        ["t.flag=true", "t.sizes=[3, 4]", "t.limit=0.25", "t.name=b"])["t"])]
+    layers = [
+        ("spot.yaml", {"iters": 5, "step": 1}),
+        ("--set", parse_set_options(["t.flag=true", "t.sizes=[3, 4]", "t.limit=0.25", "t.name=b"])["t"]),
+    ]
     p = build_params(_Params, "t", layers)
     assert (p.iters, p.step, p.flag, p.sizes, p.limit, p.name) == (5, 1.0, True, (3, 4), 0.25, "b")
     assert isinstance(p.step, float)
 
 
-@pytest.mark.parametrize("values, message", [
-    ({"iters": "many"}, "--set: t.iters: expected int"),
-    ({"iters": 1.5}, "expected int"),
-    ({"flag": 2}, "expected bool"),
-    ({"nope": 1}, "t.nope: unknown parameter"),
-    ({"sizes": 3}, "expected a list"),
-])
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        ({"iters": "many"}, "--set: t.iters: expected int"),
+        ({"iters": 1.5}, "expected int"),
+        ({"flag": 2}, "expected bool"),
+        ({"nope": 1}, "t.nope: unknown parameter"),
+        ({"sizes": 3}, "expected a list"),
+    ],
+)
 def test_bad_param_values_are_named(values, message):
     with pytest.raises(InputError, match=message):
         build_params(_Params, "t", [("--set", values)])

@@ -20,8 +20,16 @@ def run(folder: Path, stages=ENGINE_STAGES, **kw) -> dict[str, str]:
     return {f"{o.stage}/{o.subject}": o.status for o in runner.run_plan(plan, force=force)}
 
 
-ALL = {"frames/demo_a", "frames/demo_b", "frames/thing_scan", "size/box", "size/thing",
-       "combine/demo_a", "combine/demo_b", "total/dataset"}
+ALL = {
+    "frames/demo_a",
+    "frames/demo_b",
+    "frames/thing_scan",
+    "size/box",
+    "size/thing",
+    "combine/demo_a",
+    "combine/demo_b",
+    "total/dataset",
+}
 
 
 def computed(statuses: dict[str, str]) -> set[str]:
@@ -48,8 +56,7 @@ def test_second_run_runs_nothing_and_outputs_are_published(capture_folder):
     means = json.loads((out / "demo_a" / "means.json").read_text())
     sizes = json.loads((out / "sizes" / "box.json").read_text())
     assert sizes["size"] == pytest.approx(0.3)
-    assert combined["values"] == pytest.approx([2 * m + 0.3 + combined["sizes"]["thing"]
-                                                for m in means])
+    assert combined["values"] == pytest.approx([2 * m + 0.3 + combined["sizes"]["thing"] for m in means])
     total = json.loads((out / "dataset" / "total.json").read_text())
     assert total["total"] == pytest.approx(sum(total["per_demo"].values()))
 
@@ -59,8 +66,13 @@ def test_changing_one_param_reruns_that_stage_and_descendants(capture_folder):
     statuses = run(capture_folder, overrides={"combine": {"scale": 3.0}})
     assert computed(statuses) == {"combine/demo_a", "combine/demo_b", "total/dataset"}
     statuses = run(capture_folder, overrides={"size": {"margin": 0.01}})
-    assert computed(statuses) == {"size/box", "size/thing", "combine/demo_a", "combine/demo_b",
-                                  "total/dataset"}
+    assert computed(statuses) == {
+        "size/box",
+        "size/thing",
+        "combine/demo_a",
+        "combine/demo_b",
+        "total/dataset",
+    }
 
 
 def test_manifest_params_override_and_cli_wins(capture_folder):
@@ -68,15 +80,15 @@ def test_manifest_params_override_and_cli_wins(capture_folder):
     manifest.write_text(manifest.read_text() + "params: {combine: {scale: 5}}\n")
     plan = runner.make_plan(capture_folder, stages=ENGINE_STAGES)
     assert plan.node("combine", "demo_a").params.scale == 5.0
-    plan = runner.make_plan(capture_folder, stages=ENGINE_STAGES,
-                            overrides={"combine": {"scale": 7}})
+    plan = runner.make_plan(capture_folder, stages=ENGINE_STAGES, overrides={"combine": {"scale": 7}})
     assert plan.node("combine", "demo_a").params.scale == 7.0
 
 
 def test_changing_raw_input_reruns_only_that_capture(capture_folder):
     run(capture_folder)
-    shutil.copy(capture_folder / "demos/demo_a/rgb/000001.png",
-                capture_folder / "demos/demo_a/rgb/000000.png")
+    shutil.copy(
+        capture_folder / "demos/demo_a/rgb/000001.png", capture_folder / "demos/demo_a/rgb/000000.png"
+    )
     assert computed(run(capture_folder)) == {"frames/demo_a", "combine/demo_a", "total/dataset"}
 
 
@@ -87,28 +99,38 @@ def test_editing_stage_source_reruns_it(capture_folder, tmp_path, monkeypatch):
     stages = [m.replace("engine_stages", "editable_stages") for m in ENGINE_STAGES]
     run(capture_folder, stages=stages)
     source = package / "size.py"
-    source.write_text(source.read_text().replace("float(extent) + params.margin",
-                                                 "float(extent) + params.margin + 0.0"))
+    source.write_text(
+        source.read_text().replace("float(extent) + params.margin", "float(extent) + params.margin + 0.0")
+    )
     for name in list(sys.modules):
         if name.startswith("editable_stages"):
             del sys.modules[name]
     statuses = run(capture_folder, stages=stages)
-    assert computed(statuses) == {"size/box", "size/thing", "combine/demo_a", "combine/demo_b",
-                                  "total/dataset"}
+    assert computed(statuses) == {
+        "size/box",
+        "size/thing",
+        "combine/demo_a",
+        "combine/demo_b",
+        "total/dataset",
+    }
 
 
 def test_force_recomputes_stage_and_downstream(capture_folder):
     run(capture_folder)
     assert computed(run(capture_folder, force=("size",))) == {
-        "size/box", "size/thing", "combine/demo_a", "combine/demo_b", "total/dataset"}
+        "size/box",
+        "size/thing",
+        "combine/demo_a",
+        "combine/demo_b",
+        "total/dataset",
+    }
     with pytest.raises(InputError, match="--force nosuch"):
         run(capture_folder, force=("nosuch",))
 
 
 def test_until_stops_early(capture_folder):
     statuses = run(capture_folder, until="size")
-    assert set(statuses) == {"frames/demo_a", "frames/demo_b", "frames/thing_scan",
-                             "size/box", "size/thing"}
+    assert set(statuses) == {"frames/demo_a", "frames/demo_b", "frames/thing_scan", "size/box", "size/thing"}
 
 
 def test_status_explains_what_changed(capture_folder):
@@ -116,8 +138,7 @@ def test_status_explains_what_changed(capture_folder):
     assert {r.state for r in runner.plan_status(plan)} == {"missing"}
     runner.run_plan(plan)
     assert {r.state for r in runner.plan_status(plan)} == {"cached"}
-    plan = runner.make_plan(capture_folder, stages=ENGINE_STAGES,
-                            overrides={"size": {"margin": 0.5}})
+    plan = runner.make_plan(capture_folder, stages=ENGINE_STAGES, overrides={"size": {"margin": 0.5}})
     rows = {f"{r.stage}/{r.subject}": r for r in runner.plan_status(plan)}
     assert rows["frames/demo_a"].state == "cached"
     assert rows["size/box"].state == "stale"
@@ -132,10 +153,18 @@ def test_manifest_json_records_payload_digests_time_and_memory(capture_folder):
     node = plan.node("frames", "demo_a")
     record = plan.cache.read_manifest("frames", node.key)
     assert record["payload"] == json.loads(json.dumps(node.payload))
-    assert set(record["payload"]) == {"stage", "version", "source", "subject", "params",
-                                      "upstream", "raw", "context", "libraries"}
-    assert set(record["payload"]["libraries"]) == {"numpy", "open3d", "torch",
-                                                   "opencv-python-headless"}
+    assert set(record["payload"]) == {
+        "stage",
+        "version",
+        "source",
+        "subject",
+        "params",
+        "upstream",
+        "raw",
+        "context",
+        "libraries",
+    }
+    assert set(record["payload"]["libraries"]) == {"numpy", "open3d", "torch", "opencv-python-headless"}
     assert set(record["outputs"]) == {"means.json", "means.npy"}
     assert record["wall_s"] > 0 and record["peak_rss_mb"] > 10
     entry = plan.cache.entry_dir("frames", node.key)

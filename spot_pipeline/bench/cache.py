@@ -25,8 +25,7 @@ def _write_capture(path: Path, frames: int, size: tuple[int, int], seed: int) ->
         cv2.imwrite(str(path / "rgb" / f"{i:06d}.png"), rng.integers(0, 255, (h, w, 3), np.uint8))
         cv2.imwrite(str(path / "depth" / f"{i:06d}.png"), rng.integers(200, 2000, (h, w), np.uint16))
     K = [[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]]
-    (path / "intrinsics.json").write_text(json.dumps({"K": K, "width": w, "height": h,
-                                                      "depth_scale": 0.001}))
+    (path / "intrinsics.json").write_text(json.dumps({"K": K, "width": w, "height": h, "depth_scale": 0.001}))
 
 
 def make_folder(root: Path, demos: int, frames: int, size: tuple[int, int]) -> Path:
@@ -38,7 +37,8 @@ def make_folder(root: Path, demos: int, frames: int, size: tuple[int, int]) -> P
     trimesh.creation.cylinder(0.05, 0.1).export(root / "meshes" / "b.ply")
     (root / "spot.yaml").write_text(
         "task: bench\nobjects:\n  source: {name: a, mesh: meshes/a.ply}\n"
-        "  target: {name: b, mesh: meshes/b.ply}\n")
+        "  target: {name: b, mesh: meshes/b.ply}\n"
+    )
     return root
 
 
@@ -59,9 +59,14 @@ def bench_cache(demos: int = 4, frames: int = 60, size: tuple[int, int] = (256, 
         param_s, param = _timed_run(folder, overrides={"summarise": {"quantile": 0.9}})
     return {
         "benchmark": "cache",
-        "demos": demos, "frames_per_demo": frames, "frame_size": list(size),
-        "cold_run_s": round(cold_s, 3), "cold": cold,
-        "warm_run_s": round(warm_s, 3), "warm": warm,
+        "demos": demos,
+        "frames_per_demo": frames,
+        "frame_size": list(size),
+        "cold_run_s": round(cold_s, 3),
+        "cold": cold,
+        "warm_run_s": round(warm_s, 3),
+        "warm": warm,
         "warm_over_cold": round(warm_s / cold_s, 4),
-        "param_change_run_s": round(param_s, 3), "param_change": param,
+        "param_change_run_s": round(param_s, 3),
+        "param_change": param,
     }

@@ -29,8 +29,7 @@ class Params:
 def run(inputs, params: Params, out_dir: Path, rec) -> None:
     """Scaled frame means plus the sum of the object sizes."""
     means = np.load(inputs["frames"].file("means.npy"))
-    sizes = {name: json.loads(a.file("size.json").read_text())["size"]
-             for name, a in inputs["size"].items()}
+    sizes = {name: json.loads(a.file("size.json").read_text())["size"] for name, a in inputs["size"].items()}
     values = []
     for i, m in enumerate(progress.track(means, unit="frames")):
         time.sleep(params.sleep_s / max(len(means), 1))

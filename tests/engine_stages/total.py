@@ -20,7 +20,8 @@ class Params:
 
 def run(inputs, params: Params, out_dir: Path, rec) -> None:
     """Sum over demos."""
-    per_demo = {s: sum(json.loads(a.file("combined.json").read_text())["values"])
-                for s, a in inputs["combine"].items()}
-    (out_dir / "total.json").write_text(json.dumps({"per_demo": per_demo,
-                                                    "total": sum(per_demo.values())}))
+    per_demo = {
+        s: sum(json.loads(a.file("combined.json").read_text())["values"])
+        for s, a in inputs["combine"].items()
+    }
+    (out_dir / "total.json").write_text(json.dumps({"per_demo": per_demo, "total": sum(per_demo.values())}))

@@ -1,0 +1,313 @@
+"""`spot-pipeline synth`: demos, object scans, meshes, a manifest and ground truth for one task."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from spot_pipeline import progress
+from spot_pipeline.camera import intrinsics, scale_intrinsics
+from spot_pipeline.geometry import invert, make_pose
+from spot_pipeline.synth.camera_paths import arkit_error, handheld_path, orbit_path
+from spot_pipeline.synth.meshes import ObjectModel, hand_mesh
+from spot_pipeline.synth.render import (
+    HAND,
+    INSTANCE_NAMES,
+    SOURCE,
+    TARGET,
+    Environment,
+    FrameScene,
+    MeshData,
+)
+from spot_pipeline.synth.sensor import DepthNoise, lidar_depth, rgb_sensor
+from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
+from spot_pipeline.synth.writers import make_writer
+
+FORMATS = ("stray", "r3d")
+# iPhone wide camera: about 67° horizontal field of view.
+FOCAL_OVER_WIDTH = 0.755
+
+
+@dataclass
+class SynthConfig:
+    """What to generate."""
+
+    task: str
+    demos: int = 3
+    seed: int = 0
+    fmt: str = "stray"
+    rgb_size: tuple[int, int] = (640, 480)  # the apps write 1920×1440; slower to render
+    depth_size: tuple[int, int] = (256, 192)
+    fps: float = 30.0
+    duration: float | None = None  # seconds per demo; None: the task's natural pace
+    scan_frames: int = 150
+    static_camera: bool = False
+    objects: str = "scan"  # the manifest gives objects as scan captures or as mesh files
+    depth_noise: DepthNoise = field(default_factory=DepthNoise)
+    rrd: bool = False
+
+
+@dataclass
+class CaptureMotion:
+    """Everything needed to render one capture, per frame."""
+
+    capture_id: str
+    kind: str  # demo or scan
+    times: np.ndarray  # (N,)
+    X_WTab: np.ndarray  # (4, 4)
+    X_WC: np.ndarray  # (N, 4, 4) true camera poses, OpenCV axes
+    X_WC_reported: np.ndarray  # (N, 4, 4) what the phone's odometry reports
+    objects: dict[int, tuple[ObjectModel, np.ndarray]]  # instance id → (model, X_WO (N, 4, 4))
+    hand: np.ndarray | None = None  # (N, 4, 4) X_WH
+    hand_visible: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+
+def _table_pose(rng: np.random.Generator) -> np.ndarray:
+    """A table top in ARKit's world (+Y up), in front of where the phone started."""
+    table_z_up = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # table z → world +Y
+    yaw = Rotation.from_rotvec([0, rng.uniform(-np.pi, np.pi), 0]).as_matrix()
+    position = [rng.uniform(-0.2, 0.2), rng.uniform(-0.5, -0.3), rng.uniform(-0.7, -0.4)]
+    return make_pose(yaw @ table_z_up, position)
+
+
+def _intrinsics(config: SynthConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    w, h = config.rgb_size
+    f = FOCAL_OVER_WIDTH * w * rng.uniform(0.98, 1.02)
+    K_rgb = intrinsics(f, f, (w - 1) / 2 + rng.uniform(-3, 3), (h - 1) / 2 + rng.uniform(-3, 3))
+    return K_rgb, scale_intrinsics(K_rgb, config.rgb_size, config.depth_size)
+
+
+def demo_motion(
+    config: SynthConfig, index: int, source: ObjectModel, target: ObjectModel, rng: np.random.Generator
+) -> CaptureMotion:
+    """Sample a demonstration: the task's motion placed on a table, seen by a held phone."""
+    task = TASKS[config.task]
+    motion = plan_demo(task, source, target, rng, config.fps, config.duration)
+    X_WTab = _table_pose(rng)
+    X_WT = X_WTab @ motion.X_TabT
+    n = len(motion.times)
+    X_WS = X_WT @ motion.X_TS
+    centre_Tab = (motion.X_TabT[:3, 3] + (motion.X_TabT @ motion.X_TS[0])[:3, 3]) / 2 + [0, 0, 0.07]
+    centre = (X_WTab @ np.r_[centre_Tab, 1])[:3]
+    extra = 0.15 if task.target == "oven" else 0.0
+    X_WC = handheld_path(
+        rng,
+        motion.times,
+        centre,
+        X_WTab,
+        rng.uniform(0.45, 0.7) + extra,
+        -np.pi / 2 + rng.uniform(-0.5, 0.5),
+        np.radians(rng.uniform(30, 50)),
+        config.fps,
+        static=config.static_camera,
+    )
+    return CaptureMotion(
+        capture_id=f"demo_{index:03d}",
+        kind="demo",
+        times=motion.times,
+        X_WTab=X_WTab,
+        X_WC=X_WC,
+        X_WC_reported=arkit_error(rng, motion.times) @ X_WC,
+        objects={SOURCE: (source, X_WS), TARGET: (target, np.repeat(X_WT[None], n, axis=0))},
+        hand=X_WT @ motion.X_TH,
+        hand_visible=motion.hand_visible,
+        info={
+            "grasp_frame": motion.grasp_frame,
+            "release_frame": motion.release_frame,
+            "segments": motion.segments,
+            "constraints": task.constraints(source, target),
+            "X_TS": motion.X_TS,
+        },
+    )
+
+
+def scan_motion(config: SynthConfig, model: ObjectModel, rng: np.random.Generator) -> CaptureMotion:
+    """An object scan: the object alone on a table, the phone orbiting it."""
+    times = np.arange(config.scan_frames) / config.fps
+    X_WTab = _table_pose(rng)
+    X_TabO = make_pose(
+        Rotation.from_rotvec([0, 0, rng.uniform(-np.pi, np.pi)]).as_matrix(),
+        [rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0],
+    )
+    X_WO = X_WTab @ X_TabO
+    size = float(np.max(model.mesh.extents))
+    centre = (X_WO @ np.array([0, 0, model.mesh.bounds[1, 2] / 2, 1]))[:3]
+    X_WC = orbit_path(rng, times, centre, X_WTab, max(0.3, 1.9 * size + 0.12), config.fps)
+    n = len(times)
+    return CaptureMotion(
+        capture_id=f"{model.name}_scan",
+        kind="scan",
+        times=times,
+        X_WTab=X_WTab,
+        X_WC=X_WC,
+        X_WC_reported=arkit_error(rng, times) @ X_WC,
+        objects={SOURCE: (model, np.repeat(X_WO[None], n, axis=0))},
+    )
+
+
+class CaptureRenderer:
+    """Renders the frames of one capture: RGB, sensor depth, confidence and instance masks."""
+
+    def __init__(self, config: SynthConfig, motion: CaptureMotion, rng: np.random.Generator) -> None:
+        self.config, self.motion = config, motion
+        self.K_rgb, self.K_depth = _intrinsics(config, rng)
+        self.seed = int(rng.integers(1 << 62))
+        self.env = Environment(motion.X_WTab, seed=int(rng.integers(1 << 30)))
+        self.meshes = {i: MeshData.from_trimesh(model.mesh) for i, (model, _) in motion.objects.items()}
+        self.hand = MeshData.from_trimesh(hand_mesh()) if motion.hand is not None else None
+
+    def render(self, i: int) -> tuple[np.ndarray, ...]:
+        """Frame i: RGB (H, W, 3) uint8, depth (h, w) m, confidence (h, w), masks at both sizes."""
+        motion, config = self.motion, self.config
+        rng = np.random.default_rng([self.seed, i])  # per frame: any frame can be made alone
+        objects = [(inst, self.meshes[inst], X_WO[i]) for inst, (_, X_WO) in motion.objects.items()]
+        if self.hand is not None and motion.hand_visible[i]:
+            objects.append((HAND, self.hand, motion.hand[i]))
+        scene = FrameScene(self.env, objects)
+        view = scene.cast(self.K_rgb, *config.rgb_size, motion.X_WC[i], shade=True)
+        rgb = rgb_sensor(view.rgb, rng)
+        depth, confidence = lidar_depth(view.depth, config.depth_size, rng, config.depth_noise)
+        labels = scene.cast(self.K_depth, *config.depth_size, motion.X_WC[i], shade=False)
+        return rgb, depth, confidence, labels.instance, view.instance
+
+
+def render_capture(
+    config: SynthConfig, motion: CaptureMotion, path: Path, gt_dir: Path, rng: np.random.Generator, rec=None
+) -> None:
+    """Render and write a capture frame by frame, with its ground truth beside it."""
+    renderer = CaptureRenderer(config, motion, rng)
+    writer = make_writer(config.fmt, path, config.fps, config.rgb_size, config.depth_size)
+    for sub in ("masks", "masks_rgb"):
+        (gt_dir / sub).mkdir(parents=True, exist_ok=True)
+    t0 = float(rng.uniform(100.0, 5000.0))  # the phone's uptime clock
+    n = len(motion.times)
+    frames = map(renderer.render, range(n))  # streamed: one frame in memory at a time
+    for i, (rgb, depth, confidence, labels, labels_rgb) in enumerate(
+        progress.track(frames, total=n, unit="frames", description=f"synth {motion.capture_id}")
+    ):
+        writer.add_frame(
+            i, t0 + motion.times[i], rgb, depth, confidence, renderer.K_rgb, motion.X_WC_reported[i]
+        )
+        cv2.imwrite(str(gt_dir / "masks" / f"{i:06d}.png"), labels)
+        cv2.imwrite(str(gt_dir / "masks_rgb" / f"{i:06d}.png"), labels_rgb)
+        if rec is not None and i % 5 == 0:
+            from spot_pipeline.synth.rerun_log import log_frame
+
+            log_frame(rec, motion, i, renderer.K_rgb, rgb, depth, labels)
+    writer.close()
+    _write_ground_truth(config, motion, gt_dir, renderer.K_rgb, renderer.K_depth, t0)
+
+
+def _write_ground_truth(config, motion: CaptureMotion, gt_dir: Path, K_rgb, K_depth, t0) -> None:
+    X_CW = invert(motion.X_WC)
+    arrays = {
+        "timestamps": t0 + motion.times,
+        "X_WC": motion.X_WC,
+        "X_WC_reported": motion.X_WC_reported,
+        "X_WTab": motion.X_WTab,
+    }
+    names = {}
+    for inst, (model, X_WO) in motion.objects.items():
+        role = {SOURCE: "source", TARGET: "target"}[inst] if motion.kind == "demo" else "object"
+        names[role] = model.name
+        arrays[f"X_WO_{role}"] = X_WO
+        arrays[f"X_CO_{role}"] = X_CW @ X_WO
+    if motion.hand is not None:
+        arrays["X_WH"], arrays["hand_visible"] = motion.hand, motion.hand_visible
+    extra = dict(motion.info)
+    if "X_TS" in extra:
+        arrays["X_TS"] = extra.pop("X_TS")
+    np.savez_compressed(gt_dir / "poses.npz", **arrays)
+    instance_ids = {str(k): v for k, v in INSTANCE_NAMES.items()}
+    if motion.kind == "scan":
+        instance_ids[str(SOURCE)] = "object"
+    info = {
+        "capture": motion.capture_id,
+        "kind": motion.kind,
+        "format": config.fmt,
+        "task": config.task,
+        "fps": config.fps,
+        "frames": len(motion.times),
+        "rgb_size": list(config.rgb_size),
+        "depth_size": list(config.depth_size),
+        "K_rgb": K_rgb.tolist(),
+        "K_depth": K_depth.tolist(),
+        "objects": names,
+        "instance_ids": instance_ids,
+        "depth_noise": {
+            "sigma_base_m": config.depth_noise.sigma_base_m,
+            "sigma_quad": config.depth_noise.sigma_quad,
+        },
+        "poses": "poses.npz: X_WC true camera-to-world (OpenCV axes); X_WC_reported as written "
+        "to the capture; X_WO_<role> and X_CO_<role> per frame; X_TS source in target",
+        **extra,
+    }
+    (gt_dir / "info.json").write_text(json.dumps(info, indent=2))
+
+
+def capture_path(out: Path, kind: str, capture_id: str, fmt: str) -> Path:
+    """Where a capture goes: demos/<id>/ or scans/<id>/ (a folder, or <id>.r3d)."""
+    folder = out / ("demos" if kind == "demo" else "scans")
+    return folder / (f"{capture_id}.r3d" if fmt == "r3d" else capture_id)
+
+
+def write_manifest(config: SynthConfig, out: Path, source: ObjectModel, target: ObjectModel) -> None:
+    """A ready spot.yaml for the generated folder."""
+    task = TASKS[config.task]
+    lines = [f"task: {task.name}", f"description: {task.description}", "objects:"]
+    for role, model in (("source", source), ("target", target)):
+        if config.objects == "mesh":
+            lines.append(f"  {role}: {{name: {model.name}, mesh: meshes/{model.name}.ply, units: m}}")
+        else:
+            scan = capture_path(Path("."), "scan", f"{model.name}_scan", config.fmt).as_posix()
+            lines.append(f"  {role}: {{name: {model.name}, scan: {scan}}}")
+    lines.append("demos: [demos/*]")
+    (out / "spot.yaml").write_text("\n".join(lines) + "\n")
+
+
+def generate(config: SynthConfig, out: Path) -> dict:
+    """Write demos, scans, meshes, manifest and ground truth into `out`; deterministic per seed."""
+    if config.task not in TASKS:
+        raise ValueError(f"unknown task {config.task!r} (tasks: {', '.join(TASKS)})")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    source, target = task_objects(TASKS[config.task])
+    (out / "gt" / "meshes").mkdir(parents=True, exist_ok=True)
+    for model in (source, target):
+        model.mesh.export(out / "gt" / "meshes" / f"{model.name}.ply")
+        if config.objects == "mesh":
+            (out / "meshes").mkdir(exist_ok=True)
+            model.mesh.export(out / "meshes" / f"{model.name}.ply")
+    rec = None
+    if config.rrd:
+        from spot_pipeline.synth.rerun_log import open_synth_recording
+
+        rec = open_synth_recording(out / "synth.rrd")
+    seeds = np.random.SeedSequence(config.seed).spawn(config.demos + 2)
+    motions = []
+    for k, model in enumerate((source, target)):
+        if config.objects == "scan":
+            motions.append((scan_motion(config, model, np.random.default_rng(seeds[k])), seeds[k]))
+    for d in range(config.demos):
+        rng = np.random.default_rng(seeds[2 + d])
+        motions.append((demo_motion(config, d, source, target, rng), seeds[2 + d]))
+    written = []
+    for motion, seed in motions:
+        path = capture_path(out, motion.kind, motion.capture_id, config.fmt)
+        gt_dir = out / "gt" / path.name
+        render_capture(config, motion, path, gt_dir, np.random.default_rng(seed.spawn(1)[0]), rec)
+        if rec is not None:
+            from spot_pipeline.synth.rerun_log import log_capture
+
+            log_capture(rec, motion)
+        written.append(str(path.relative_to(out)))
+    write_manifest(config, out, source, target)
+    if rec is not None:
+        rec.close()
+    return {"task": config.task, "captures": written, "manifest": str(out / "spot.yaml")}
