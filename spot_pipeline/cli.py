@@ -69,7 +69,8 @@ def run(
         console.print(table)
     counts = {s: sum(o.status == s for o in outcomes) for s in ("computed", "cached", "failed", "skipped")}
     console.print(", ".join(f"{n} {s}" for s, n in counts.items() if n) or "no stages to run")
-    console.print(f"outputs: {plan.folder / OUTPUT_DIR}   cache: {plan.cache.root}")
+    console.print(f"outputs: {plan.folder / OUTPUT_DIR}", soft_wrap=True)
+    console.print(f"cache:   {plan.cache.root}", soft_wrap=True)
     failures = [o for o in outcomes if o.status == "failed"]
     for o in failures:
         _report(o.error)
@@ -137,7 +138,63 @@ def inspect(
     console.print(f"{len(paths)} recordings, {chunks} chunks" + (f" → {save}" if save else ""))
 
 
-BENCHMARKS = ("cache",)
+def _size(text: str, option: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(None, f"{option} {text}: expected WIDTHxHEIGHT, e.g. 640x480") from None
+    if w < 16 or h < 16:
+        raise InputError(None, f"{option} {text}: too small")
+    return w, h
+
+
+@app.command()
+def synth(
+    task: str = typer.Argument(..., help="mug-on-coaster, plant-in-vase, pour-water or plate-into-oven."),
+    out: Path = typer.Option(..., "--out", help="Folder to write (created)."),
+    demos: int = typer.Option(3, "--demos", min=0, help="Number of demonstrations."),
+    seed: int = typer.Option(0, "--seed", help="Random seed; the output is deterministic for it."),
+    fmt: str = typer.Option("stray", "--format", help="stray (folder) or r3d (Record3D file)."),
+    rgb_size: str = typer.Option("640x480", "--rgb-size", help="RGB resolution (the apps: 1920x1440)."),
+    depth_size: str = typer.Option("256x192", "--depth-size", help="LiDAR depth resolution."),
+    fps: float = typer.Option(30.0, "--fps", min=1.0),
+    duration: float | None = typer.Option(None, "--duration", help="Seconds per demo (default: natural)."),
+    scan_frames: int = typer.Option(150, "--scan-frames", min=10, help="Frames per object scan."),
+    static_camera: bool = typer.Option(False, "--static-camera", help="A phone on a tripod."),
+    objects: str = typer.Option(
+        "scan", "--objects", help="Manifest objects as 'scan' captures or 'mesh' files."
+    ),
+    rrd: bool = typer.Option(False, "--rrd", help="Also log the scene to OUT/synth.rrd."),
+) -> None:
+    """Write synthetic iPhone demonstrations with ground truth, ready for `spot-pipeline run`."""
+    from spot_pipeline.synth.generate import FORMATS, SynthConfig, generate
+    from spot_pipeline.synth.tasks import TASKS
+
+    if task not in TASKS:
+        raise InputError(None, f"synth {task}: unknown task (tasks: {', '.join(TASKS)})")
+    if fmt not in FORMATS:
+        raise InputError(None, f"--format {fmt}: expected one of {', '.join(FORMATS)}")
+    if objects not in ("scan", "mesh"):
+        raise InputError(None, f"--objects {objects}: expected scan or mesh")
+    config = SynthConfig(
+        task=task,
+        demos=demos,
+        seed=seed,
+        fmt=fmt,
+        rgb_size=_size(rgb_size, "--rgb-size"),
+        depth_size=_size(depth_size, "--depth-size"),
+        fps=fps,
+        duration=duration,
+        scan_frames=scan_frames,
+        static_camera=static_camera,
+        objects=objects,
+        rrd=rrd,
+    )
+    summary = generate(config, out)
+    console.print(f"wrote {len(summary['captures'])} captures to {out}; run: spot-pipeline run {out}")
+
+
+BENCHMARKS = ("cache", "synth")
 
 
 @app.command()
@@ -148,9 +205,14 @@ def bench(
     """Run a benchmark and print its JSON result."""
     if name not in BENCHMARKS:
         raise InputError(None, f"bench {name}: unknown benchmark (known: {', '.join(BENCHMARKS)})")
-    from spot_pipeline.bench.cache import bench_cache
+    if name == "cache":
+        from spot_pipeline.bench.cache import bench_cache
 
-    result = bench_cache()
+        result = bench_cache()
+    else:
+        from spot_pipeline.bench.synth import bench_synth
+
+        result = bench_synth()
     text = json.dumps(result, indent=2)
     if out is not None:
         out.write_text(text + "\n")

@@ -167,3 +167,17 @@ def test_two_concurrent_runs_make_one_entry_per_key(capture_folder, engine_env):
         digests = [json.loads((e / "manifest.json").read_text())["outputs"] for e in entries(cache, stage)]
         again = [json.loads((e / "manifest.json").read_text())["outputs"] for e in entries(other, stage)]
         assert digests == again
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["synth", "juggling", "--out", "x"], "synth juggling: unknown task"),
+        (["synth", "pour-water", "--out", "x", "--format", "polycam"], "--format polycam: expected one of"),
+        (["synth", "pour-water", "--out", "x", "--rgb-size", "big"], "--rgb-size big: expected WIDTHxHEIGHT"),
+    ],
+)
+def test_synth_bad_arguments(args, expected, engine_env, tmp_path):
+    result = spot(*args, env=engine_env, check=False)
+    assert result.returncode == 2
+    assert expected in error_line(result)
