@@ -73,3 +73,19 @@ def engine_env(monkeypatch) -> dict[str, str]:
     env["PYTHONPATH"] = os.pathsep.join([str(TESTS_DIR), env.get("PYTHONPATH", "")])
     env.pop("SPOT_CACHE", None)
     return env
+
+
+SMALL_SYNTH = dict(rgb_size=(320, 240), depth_size=(160, 120), fps=10.0, duration=2.0, scan_frames=10)
+
+
+@pytest.fixture(scope="session")
+def synth_folders(tmp_path_factory) -> dict[str, Path]:
+    """The same tiny mug-on-coaster scene (one demo, two short scans) in both app formats."""
+    from spot_pipeline.synth.generate import SynthConfig, generate
+
+    out = {}
+    for fmt in ("stray", "r3d"):
+        folder = tmp_path_factory.mktemp(f"synth_{fmt}")
+        generate(SynthConfig("mug-on-coaster", demos=1, seed=3, fmt=fmt, **SMALL_SYNTH), folder)
+        out[fmt] = folder
+    return out

@@ -17,19 +17,6 @@ from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.meshes import OBJECTS
 from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
 
-SMALL = dict(rgb_size=(320, 240), depth_size=(160, 120), fps=10.0, duration=2.0, scan_frames=10)
-
-
-@pytest.fixture(scope="session")
-def synth_folders(tmp_path_factory) -> dict[str, Path]:
-    """One tiny mug-on-coaster folder per format (one demo, two short scans)."""
-    out = {}
-    for fmt in ("stray", "r3d"):
-        folder = tmp_path_factory.mktemp(f"synth_{fmt}")
-        generate(SynthConfig("mug-on-coaster", demos=1, seed=3, fmt=fmt, **SMALL), folder)
-        out[fmt] = folder
-    return out
-
 
 def _capture(folder: Path, fmt: str) -> tuple[dict, Path]:
     if fmt == "stray":

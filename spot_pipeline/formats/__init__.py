@@ -23,3 +23,27 @@ def detect_format(path: Path) -> str | None:
     if (path / "rgb").is_dir() and (path / "intrinsics.json").is_file():
         return "folder"
     return None
+
+
+def open_capture(path: Path):
+    """A reader for the capture at path (its format detected from its files)."""
+    from spot_pipeline.errors import InputError
+
+    fmt = detect_format(path)
+    if fmt == "stray":
+        from spot_pipeline.formats.stray import StrayCapture
+
+        return StrayCapture(path)
+    if fmt == "record3d":
+        from spot_pipeline.formats.record3d import Record3DCapture
+
+        return Record3DCapture(path)
+    if fmt == "polycam":
+        from spot_pipeline.formats.polycam import PolycamCapture
+
+        return PolycamCapture(path)
+    if fmt == "folder":
+        from spot_pipeline.formats.folder import FolderCapture
+
+        return FolderCapture(path)
+    raise InputError(path, "not a capture of a known format (Stray, Record3D, Polycam or plain folder)")

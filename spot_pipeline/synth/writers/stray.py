@@ -55,4 +55,4 @@ class StrayWriter:
         self.container.close()
         self.odometry.close()
         if self.K is not None:
-            np.savetxt(self.path / "camera_matrix.csv", self.K, delimiter=",", fmt="%.6f")
+            np.savetxt(self.path / "camera_matrix.csv", self.K, delimiter=",", fmt="%.9f")
