@@ -194,7 +194,7 @@ def synth(
     console.print(f"wrote {len(summary['captures'])} captures to {out}; run: spot-pipeline run {out}")
 
 
-BENCHMARKS = ("cache", "synth")
+BENCHMARKS = ("cache", "synth", "ingest")
 
 
 @app.command()
@@ -209,10 +209,14 @@ def bench(
         from spot_pipeline.bench.cache import bench_cache
 
         result = bench_cache()
-    else:
+    elif name == "synth":
         from spot_pipeline.bench.synth import bench_synth
 
         result = bench_synth()
+    else:
+        from spot_pipeline.bench.ingest import bench_ingest
+
+        result = bench_ingest()
     text = json.dumps(result, indent=2)
     if out is not None:
         out.write_text(text + "\n")

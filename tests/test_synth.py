@@ -216,3 +216,18 @@ def test_generated_folder_is_a_valid_capture_folder(synth_folders):
         assert [c.id for c in manifest.demos] == [f"demo_000{suffix}"]
         assert sorted(c.id for c in manifest.scans) == [f"coaster_scan{suffix}", f"mug_scan{suffix}"]
         assert {c.format for c in manifest.captures.values()} == {"stray" if fmt == "stray" else "record3d"}
+
+
+def test_synth_recording_has_scene_cameras_and_trajectories(tmp_path):
+    from rerun.chunk import RrdReader
+
+    config = dict(rgb_size=(96, 72), depth_size=(48, 36), fps=5.0, duration=2.0, scan_frames=10)
+    generate(SynthConfig("mug-on-coaster", demos=1, seed=1, rrd=True, **config), tmp_path)
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(tmp_path / "synth.rrd").stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    assert rows["/synth/demo_000/world/mug/mesh"] == 1
+    assert rows["/synth/demo_000/world/trajectories/mug"] == 1
+    assert rows["/synth/demo_000/world/trajectories/camera"] == 1
+    assert rows["/synth/demo_000/world/camera/rgb"] == 2  # every fifth of 10 frames
+    assert rows["/synth/mug_scan/world/mug/mesh"] == 1

@@ -267,7 +267,8 @@ def write_manifest(config: SynthConfig, out: Path, source: ObjectModel, target: 
         else:
             scan = capture_path(Path("."), "scan", f"{model.name}_scan", config.fmt).as_posix()
             lines.append(f"  {role}: {{name: {model.name}, scan: {scan}}}")
-    lines.append("demos: [demos/*]")
+    if config.demos:
+        lines.append("demos: [demos/*]")
     (out / "spot.yaml").write_text("\n".join(lines) + "\n")
 
 

@@ -1,0 +1,1 @@
+"""Object mesh reconstruction from a scan capture: isolate, fuse, close, refine."""
