@@ -164,6 +164,8 @@ def synth(
     objects: str = typer.Option(
         "scan", "--objects", help="Manifest objects as 'scan' captures or 'mesh' files."
     ),
+    drift_mm: float = typer.Option(4.0, "--drift-mm", help="Odometry drift reached by the end of a capture."),
+    drift_deg: float = typer.Option(0.25, "--drift-deg", help="Rotational odometry drift by the end."),
     rrd: bool = typer.Option(False, "--rrd", help="Also log the scene to OUT/synth.rrd."),
 ) -> None:
     """Write synthetic iPhone demonstrations with ground truth, ready for `spot-pipeline run`."""
@@ -189,6 +191,8 @@ def synth(
         static_camera=static_camera,
         objects=objects,
         rrd=rrd,
+        drift_m=drift_mm / 1000.0,
+        drift_deg=drift_deg,
     )
     summary = generate(config, out)
     console.print(f"wrote {len(summary['captures'])} captures to {out}; run: spot-pipeline run {out}")

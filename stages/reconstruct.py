@@ -73,7 +73,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
             if with_table:
                 mask = region_mask(region, depth, frame.K, X, params.icp_ring, min_height=-0.02, raster=ring)
             else:
-                mask = region_mask(region, depth, frame.K, X, params.margin, raster=raster)
+                mask = region_mask(region, depth, frame.K, X, params.margin, raster=raster, ring=ring)
             yield np.where(mask, depth, 0.0), frame.rgb, frame.K, X
 
     X_WC = capture.X_WC.copy()

@@ -61,41 +61,60 @@ def table_frame(plane: np.ndarray, origin_W: np.ndarray, cameras_W: np.ndarray) 
     return make_pose(np.stack([x, np.cross(n, x), n], axis=1), origin)
 
 
+def _plane_towards(cloud: o3d.geometry.PointCloud, threshold: float, viewpoint: np.ndarray) -> np.ndarray:
+    o3d.utility.random.seed(0)
+    plane, _ = cloud.segment_plane(threshold, ransac_n=3, num_iterations=1000)
+    plane = np.asarray(plane) / np.linalg.norm(plane[:3])
+    return plane if viewpoint @ plane[:3] + plane[3] > 0 else -plane
+
+
 def isolate_object(
     capture: Capture,
     sample_frames: int = 12,
     max_depth: float = 1.5,
     plane_threshold: float = 0.005,
-    min_height: float = 0.004,
+    min_height: float = 0.008,
     cluster_eps: float = 0.012,
     prompt: dict | None = None,
 ) -> ObjectRegion:
-    """Table plane and the object above it: the prompted cluster, or the largest near the orbit centre."""
+    """Table plane and the object above it: the prompted cluster, or the largest near the orbit centre.
+
+    Each sampled frame removes its own view of the table plane, so odometry drift between
+    frames cannot blur the table into a slab that swallows the object's base.
+    """
     picks = np.unique(np.linspace(0, len(capture) - 1, sample_frames).round().astype(int))
-    parts = [_frame_points(capture, int(i), max_depth) for i in picks]
-    points = np.concatenate([p for p, _ in parts])
-    colors = np.concatenate([c for _, c in parts])
-    if len(points) < 1000:
+    all_points, above_points, above_colors = [], [], []
+    for i in picks:
+        points, colors = _frame_points(capture, int(i), max_depth)
+        if len(points) < 500:
+            continue
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        plane = _plane_towards(cloud, plane_threshold, capture.X_WC[int(i)][:3, 3])
+        height = points @ plane[:3] + plane[3]
+        above = (height > min_height) & (height < 0.6)
+        all_points.append(points[::4])
+        above_points.append(points[above])
+        above_colors.append(colors[above])
+    if not all_points:
         raise InputError(capture.root, "too few depth points to find the table and the object")
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.colors = o3d.utility.Vector3dVector(colors / 255.0)
-    cloud = cloud.voxel_down_sample(0.003)
-    points = np.asarray(cloud.points)
-    colors = (np.asarray(cloud.colors) * 255).astype(np.uint8)
-    o3d.utility.random.seed(0)
-    plane, _ = cloud.segment_plane(plane_threshold, ransac_n=3, num_iterations=2000)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(all_points)))
     centre = orbit_centre(capture.X_WC)
-    X_WTab = table_frame(np.asarray(plane), centre, capture.X_WC[:, :3, 3])
-    p_Tab = transform_points(invert(X_WTab), points)
-    above = (p_Tab[:, 2] > min_height) & (p_Tab[:, 2] < 0.6) & (np.linalg.norm(p_Tab[:, :2], axis=1) < 0.5)
-    candidates = p_Tab[above]
+    plane = _plane_towards(cloud, plane_threshold * 2, capture.X_WC[0][:3, 3])
+    X_WTab = table_frame(plane, centre, capture.X_WC[:, :3, 3])
+    candidates_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(above_points)))
+    candidates_cloud.colors = o3d.utility.Vector3dVector(np.concatenate(above_colors) / 255.0)
+    candidates_cloud = candidates_cloud.voxel_down_sample(0.003)
+    candidates = transform_points(invert(X_WTab), np.asarray(candidates_cloud.points))
+    colors = (np.asarray(candidates_cloud.colors) * 255).astype(np.uint8)
+    near = np.linalg.norm(candidates[:, :2], axis=1) < 0.5
+    candidates, colors = candidates[near], colors[near]
     if len(candidates) < 50:
         raise InputError(capture.root, "found no object above the table plane")
     sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(candidates))
     labels = np.asarray(sub.cluster_dbscan(cluster_eps, min_points=10))
     chosen = _choose_cluster(candidates, labels, capture, X_WTab, prompt)
     object_points = candidates[labels == chosen]
-    object_colors = colors[above][labels == chosen]
+    object_colors = colors[labels == chosen]
     hull = cv2.convexHull(object_points[:, :2].astype(np.float32)).reshape(-1, 2).astype(np.float64)
     # Re-centre the table frame under the footprint.
     centre_xy = (object_points[:, :2].min(0) + object_points[:, :2].max(0)) / 2
@@ -156,6 +175,22 @@ def footprint_raster(region: ObjectRegion, margin: float, cell: float = 0.001):
     return mask.astype(bool), low, cell
 
 
+def _local_table_height(p_Tab: np.ndarray, near: np.ndarray) -> np.ndarray:
+    """Heights above this frame's own view of the table (a plane fitted to the ring around the
+    object), so that odometry drift between frames does not move the cut between table and object."""
+    table = near & (np.abs(p_Tab[:, 2]) < 0.03)
+    if table.sum() < 50:
+        return p_Tab[:, 2]
+    A = np.c_[p_Tab[table, :2], np.ones(table.sum())]
+    z = p_Tab[table, 2]
+    keep = np.ones(len(z), bool)
+    for _ in range(3):  # refit without the points far off the plane (the object's base, noise)
+        coef = np.linalg.lstsq(A[keep], z[keep], rcond=None)[0]
+        residual = z - A @ coef
+        keep = np.abs(residual) < max(3 * np.std(residual[keep]), 0.002)
+    return p_Tab[:, 2] - np.c_[p_Tab[:, :2], np.ones(len(p_Tab))] @ coef
+
+
 def region_mask(
     region: ObjectRegion,
     depth: np.ndarray,
@@ -164,17 +199,27 @@ def region_mask(
     margin: float = 0.01,
     min_height: float = 0.004,
     raster=None,
+    ring=None,
 ) -> np.ndarray:
-    """Pixels whose depth point lies inside the object's prism (above the table, within the footprint)."""
+    """Pixels whose depth point lies inside the object's prism (above the table, within the footprint).
+
+    `ring`, a wider footprint raster, selects the table around the object to measure heights from.
+    """
     raster = raster or footprint_raster(region, margin)
-    grid, low, cell = raster
     valid = depth > 0
     v, u = np.nonzero(valid)
     p_Tab = transform_points(invert(region.X_WTab) @ X_WC, backproject(K, depth, valid))
-    ij = np.round((p_Tab[:, :2] - low) / cell).astype(int)
-    within = (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[0])
-    inside = within & (p_Tab[:, 2] > min_height) & (p_Tab[:, 2] < region.height + margin)
-    inside[inside] = grid[ij[inside, 1], ij[inside, 0]]
+    inside = _in_raster(p_Tab, raster)
+    height = p_Tab[:, 2] if ring is None else _local_table_height(p_Tab, _in_raster(p_Tab, ring) & ~inside)
+    inside &= (height > min_height) & (height < region.height + margin)
     mask = np.zeros(depth.shape, bool)
     mask[v[inside], u[inside]] = True
     return mask
+
+
+def _in_raster(p_Tab: np.ndarray, raster) -> np.ndarray:
+    grid, low, cell = raster
+    ij = np.round((p_Tab[:, :2] - low) / cell).astype(int)
+    within = (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[0])
+    within[within] = grid[ij[within, 1], ij[within, 0]]
+    return within

@@ -49,6 +49,8 @@ class SynthConfig:
     static_camera: bool = False
     objects: str = "scan"  # the manifest gives objects as scan captures or as mesh files
     depth_noise: DepthNoise = field(default_factory=DepthNoise)
+    drift_m: float = 0.004  # odometry drift reached by the end of a capture (ARKit: a few mm)
+    drift_deg: float = 0.25
     rrd: bool = False
 
 
@@ -113,7 +115,7 @@ def demo_motion(
         times=motion.times,
         X_WTab=X_WTab,
         X_WC=X_WC,
-        X_WC_reported=arkit_error(rng, motion.times) @ X_WC,
+        X_WC_reported=arkit_error(rng, motion.times, config.drift_m, np.radians(config.drift_deg)) @ X_WC,
         objects={SOURCE: (source, X_WS), TARGET: (target, np.repeat(X_WT[None], n, axis=0))},
         hand=X_WT @ motion.X_TH,
         hand_visible=motion.hand_visible,
@@ -146,7 +148,7 @@ def scan_motion(config: SynthConfig, model: ObjectModel, rng: np.random.Generato
         times=times,
         X_WTab=X_WTab,
         X_WC=X_WC,
-        X_WC_reported=arkit_error(rng, times) @ X_WC,
+        X_WC_reported=arkit_error(rng, times, config.drift_m, np.radians(config.drift_deg)) @ X_WC,
         objects={SOURCE: (model, np.repeat(X_WO[None], n, axis=0))},
     )
 
