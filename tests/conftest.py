@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import trimesh
+
+from spot_pipeline.synth.writers.folder import FolderWriter
 
 TESTS_DIR = Path(__file__).parent
 sys.path.insert(0, str(TESTS_DIR))
@@ -19,18 +19,22 @@ ENGINE_STAGES = ["engine_stages.frames", "engine_stages.size", "engine_stages.co
 
 
 def write_folder_capture(path: Path, n_frames: int, seed: int, size=(8, 6)) -> Path:
-    """A plain-folder RGB-D capture (rgb/, depth/, intrinsics.json) with random content."""
+    """A plain-folder RGB-D capture (rgb/, depth/, intrinsics.json, poses.txt) with random content."""
     rng = np.random.default_rng(seed)
-    (path / "rgb").mkdir(parents=True)
-    (path / "depth").mkdir()
     w, h = size
+    writer = FolderWriter(path, 30.0, size, size)
+    K = np.array([[10.0, 0, w / 2], [0, 10.0, h / 2], [0, 0, 1]])
     for i in range(n_frames):
-        cv2.imwrite(str(path / "rgb" / f"{i:06d}.png"), rng.integers(0, 255, (h, w, 3), np.uint8))
-        cv2.imwrite(str(path / "depth" / f"{i:06d}.png"), rng.integers(300, 900, (h, w), np.uint16))
-    K = [[10.0, 0, w / 2], [0, 10.0, h / 2], [0, 0, 1]]
-    (path / "intrinsics.json").write_text(
-        json.dumps({"K": K, "width": w, "height": h, "depth_scale": 0.001, "fps": 30})
-    )
+        writer.add_frame(
+            i,
+            i / 30.0,
+            rng.integers(0, 255, (h, w, 3), np.uint8),
+            rng.uniform(0.3, 0.9, (h, w)),
+            None,
+            K,
+            np.eye(4),
+        )
+    writer.close()
     return path
 
 
@@ -80,11 +84,11 @@ SMALL_SYNTH = dict(rgb_size=(320, 240), depth_size=(160, 120), fps=10.0, duratio
 
 @pytest.fixture(scope="session")
 def synth_folders(tmp_path_factory) -> dict[str, Path]:
-    """The same tiny mug-on-coaster scene (one demo, two short scans) in both app formats."""
+    """The same tiny mug-on-coaster scene (one demo, two short scans) in each writer's format."""
     from spot_pipeline.synth.generate import SynthConfig, generate
 
     out = {}
-    for fmt in ("stray", "r3d"):
+    for fmt in ("stray", "r3d", "folder"):
         folder = tmp_path_factory.mktemp(f"synth_{fmt}")
         generate(SynthConfig("mug-on-coaster", demos=1, seed=3, fmt=fmt, **SMALL_SYNTH), folder)
         out[fmt] = folder

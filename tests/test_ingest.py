@@ -48,7 +48,7 @@ def ingest(folder: Path, **params) -> Capture:
 def ingested(synth_folders, tmp_path_factory) -> dict[str, Capture]:
     """The synthetic demo ingested from its Stray and its Record3D form."""
     out = {}
-    for fmt, name in (("stray", "demo_000"), ("r3d", "demo_000.r3d")):
+    for fmt, name in (("stray", "demo_000"), ("r3d", "demo_000.r3d"), ("folder", "demo_000")):
         folder = make_folder(
             tmp_path_factory.mktemp(f"ingest_{fmt}") / "f",
             synth_folders[fmt] / "demos" / name,
@@ -74,6 +74,11 @@ def test_stray_and_record3d_give_the_same_capture(ingested, synth_folders):
         assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 6
     info = json.loads((synth_folders["stray"] / "gt" / "demo_000" / "info.json").read_text())
     assert np.allclose(stray.K[0], info["K_depth"], atol=1e-6)
+    # The generator's plain-folder form of the same scene ingests to the same capture too.
+    plain = ingested["folder"]
+    assert plain.meta["format"] == "folder"
+    assert np.allclose(plain.K, stray.K, atol=1e-6) and np.abs(plain.X_WC - stray.X_WC).max() < 1e-6
+    assert np.allclose(plain.frame(5).depth, stray.frame(5).depth, atol=1e-6)
 
 
 def test_poses_and_depth_agree_across_frames(ingested, synth_folders):

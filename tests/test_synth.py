@@ -215,7 +215,8 @@ def test_generated_folder_is_a_valid_capture_folder(synth_folders):
         suffix = ".r3d" if fmt == "r3d" else ""
         assert [c.id for c in manifest.demos] == [f"demo_000{suffix}"]
         assert sorted(c.id for c in manifest.scans) == [f"coaster_scan{suffix}", f"mug_scan{suffix}"]
-        assert {c.format for c in manifest.captures.values()} == {"stray" if fmt == "stray" else "record3d"}
+        expected = {"stray": "stray", "r3d": "record3d", "folder": "folder"}[fmt]
+        assert {c.format for c in manifest.captures.values()} == {expected}
 
 
 def test_synth_recording_has_scene_cameras_and_trajectories(tmp_path):

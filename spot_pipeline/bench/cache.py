@@ -2,30 +2,35 @@
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import trimesh
 
 from spot_pipeline import runner
+from spot_pipeline.synth.writers.folder import FolderWriter
 
 WORKLOAD = ["spot_pipeline.bench.workload.decode", "spot_pipeline.bench.workload.summarise"]
 
 
 def _write_capture(path: Path, frames: int, size: tuple[int, int], seed: int) -> None:
     rng = np.random.default_rng(seed)
-    (path / "rgb").mkdir(parents=True)
-    (path / "depth").mkdir()
     w, h = size
+    writer = FolderWriter(path, 30.0, size, size)
+    K = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], float)
     for i in range(frames):
-        cv2.imwrite(str(path / "rgb" / f"{i:06d}.png"), rng.integers(0, 255, (h, w, 3), np.uint8))
-        cv2.imwrite(str(path / "depth" / f"{i:06d}.png"), rng.integers(200, 2000, (h, w), np.uint16))
-    K = [[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]]
-    (path / "intrinsics.json").write_text(json.dumps({"K": K, "width": w, "height": h, "depth_scale": 0.001}))
+        writer.add_frame(
+            i,
+            i / 30.0,
+            rng.integers(0, 255, (h, w, 3), np.uint8),
+            rng.uniform(0.2, 2.0, (h, w)),
+            None,
+            K,
+            np.eye(4),
+        )
+    writer.close()
 
 
 def make_folder(root: Path, demos: int, frames: int, size: tuple[int, int]) -> Path:

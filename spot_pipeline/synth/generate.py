@@ -28,7 +28,7 @@ from spot_pipeline.synth.sensor import DepthNoise, lidar_depth, rgb_sensor
 from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
 from spot_pipeline.synth.writers import make_writer
 
-FORMATS = ("stray", "r3d")
+FORMATS = ("stray", "r3d", "folder")
 # iPhone wide camera: about 67° horizontal field of view.
 FOCAL_OVER_WIDTH = 0.755
 

@@ -35,7 +35,7 @@ class CaptureWriter(Protocol):
 def make_writer(
     fmt: str, path: Path, fps: float, rgb_size: tuple[int, int], depth_size: tuple[int, int]
 ) -> CaptureWriter:
-    """A writer for `stray` (folder) or `r3d` (Record3D file)."""
+    """A writer for `stray` (Stray Scanner folder), `r3d` (Record3D file) or `folder` (plain)."""
     if fmt == "stray":
         from spot_pipeline.synth.writers.stray import StrayWriter
 
@@ -44,4 +44,8 @@ def make_writer(
         from spot_pipeline.synth.writers.record3d import Record3DWriter
 
         return Record3DWriter(path, fps, rgb_size, depth_size)
+    if fmt == "folder":
+        from spot_pipeline.synth.writers.folder import FolderWriter
+
+        return FolderWriter(path, fps, rgb_size, depth_size)
     raise ValueError(f"unknown capture format {fmt!r}")
