@@ -333,3 +333,82 @@ def test_ingest_recording_has_cameras_images_and_fused_cloud(ingested, synth_fol
     assert rows["/demo_000/ingest/world/camera/rgb"] == 2  # frames 0 and 10 (every 10th)
     assert rows["/demo_000/ingest/world/camera/depth"] == 2
     assert "/demo_000/ingest/world/fused" in rows and "/demo_000/ingest/world/camera_path" in rows
+
+
+def test_stray_variants_15_column_odometry_npy_depth_and_imu(synth_folders, tmp_path):
+    folder = make_folder(
+        tmp_path / "f", synth_folders["stray"] / "demos" / "demo_000", synth_folders["stray"]
+    )
+    capture_dir = folder / "demos" / "demo_000"
+    reference = ingest(make_folder(tmp_path / "g", capture_dir, synth_folders["stray"]))
+    K = np.loadtxt(capture_dir / "camera_matrix.csv", delimiter=",")
+    lines = _odometry_rows(capture_dir / "odometry.csv")
+    header = lines[0] + ", fx, fy, cx, cy, distortion_center_x, distortion_center_y"
+    # newer app versions: per-frame intrinsics (here the focal length grows frame by frame)
+    rows = [
+        f"{line}, {K[0, 0] + i}, {K[1, 1] + i}, {K[0, 2]}, {K[1, 2]}, , " for i, line in enumerate(lines[1:])
+    ]
+    (capture_dir / "odometry.csv").write_text("\n".join([header, *rows]) + "\n")
+    # older app versions: depth as uint16 millimetre .npy
+    for png in sorted((capture_dir / "depth").glob("*.png")):
+        np.save(png.with_suffix(".npy"), cv2.imread(str(png), cv2.IMREAD_UNCHANGED))
+        png.unlink()
+    (capture_dir / "imu.csv").write_text(
+        "timestamp, a_x, a_y, a_z, alpha_x, alpha_y, alpha_z\n"
+        "1.0, 0.0, -1.0, 0.0, 0.01, 0.0, 0.0\n1.01, 0.0, -1.0, 0.0, 0.02, 0.0, 0.0\n"
+    )
+    capture = ingest(folder)
+    assert np.isclose(capture.K_rgb[7][0, 0], K[0, 0] + 7)
+    assert np.isclose(capture.K[7][0, 0], (K[0, 0] + 7) * 0.5)
+    assert np.array_equal(capture.frame(4).depth, reference.frame(4).depth)
+    imu = np.load(Path(capture.root) / "imu.npy")
+    assert imu.shape == (2, 7) and imu[1, 4] == pytest.approx(0.02)
+
+
+def test_polycam_prefers_corrected_cameras(ingested, synth_folders, tmp_path):
+    stray_dir = synth_folders["stray"] / "demos" / "demo_000"
+    video = cv2.VideoCapture(str(stray_dir / "rgb.mp4"))
+    rgb_frames = [video.read()[1][:, :, ::-1] for _ in range(20)]
+    capture_dir = tmp_path / "capture"
+    _write_polycam(ingested["stray"], rgb_frames, capture_dir, stray_dir)
+    keyframes = capture_dir / "keyframes"
+    shutil.copytree(keyframes / "images", keyframes / "corrected_images")
+    shutil.copytree(keyframes / "cameras", keyframes / "corrected_cameras")
+    for path in (keyframes / "corrected_cameras").glob("*.json"):
+        camera = json.loads(path.read_text())
+        camera["t_03"] += 0.01  # the corrected pose is 1 cm off the raw one
+        path.write_text(json.dumps(camera))
+    capture = ingest(make_folder(tmp_path / "f", capture_dir, synth_folders["stray"]))
+    shift = capture.X_WC[:, 0, 3] - ingested["stray"].X_WC[:, 0, 3]
+    assert np.allclose(shift, 0.01, atol=1e-6)
+
+
+def test_record3d_with_rgbd_video(ingested, synth_folders, tmp_path):
+    import av
+
+    source = synth_folders["r3d"] / "demos" / "demo_000.r3d"
+    video_path = tmp_path / "rgbd.mp4"
+    with zipfile.ZipFile(source) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    container = av.open(str(video_path), "w")
+    stream = container.add_stream("libx264" if "libx264" in av.codecs_available else "mpeg4", rate=10)
+    stream.width, stream.height, stream.pix_fmt = 320, 240, "yuv420p"
+    for i in range(20):
+        rgb = cv2.imdecode(np.frombuffer(members.pop(f"rgbd/{i}.jpg"), np.uint8), cv2.IMREAD_COLOR)[
+            :, :, ::-1
+        ]
+        for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")):
+            container.mux(packet)
+    for packet in stream.encode():
+        container.mux(packet)
+    container.close()
+    members["rgbd.mp4"] = video_path.read_bytes()
+    target = tmp_path / "capture" / "demo_000.r3d"
+    target.parent.mkdir()
+    with zipfile.ZipFile(target, "w") as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    capture = ingest(make_folder(tmp_path / "f", target, synth_folders["r3d"]))
+    assert len(capture) == 20
+    assert np.abs(capture.X_WC - ingested["r3d"].X_WC).max() < 1e-9
+    assert np.abs(capture.frame(10).rgb.astype(int) - ingested["r3d"].frame(10).rgb.astype(int)).mean() < 6
