@@ -15,7 +15,7 @@ from spot_pipeline.capture import Capture
 from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import invert, make_pose, transform_points
 from spot_pipeline.manifest import UNITS
-from spot_pipeline.reconstruct.fuse import clean_edges, close_on_table, decimate, fuse_frames, repair
+from spot_pipeline.reconstruct.fuse import clean_edges, decimate, fuse_frames, solid_mesh
 from spot_pipeline.reconstruct.isolate import footprint_raster, isolate_object, region_mask
 from spot_pipeline.reconstruct.refine import refine_poses
 
@@ -32,13 +32,13 @@ PUBLISH = {"mesh.ply": "meshes/{subject}.ply", "object.json": "meshes/{subject}.
 class Params:
     """Parameters of the reconstruct stage."""
 
-    voxel_size: float = 0.002
-    trunc_voxels: float = 4.0
+    voxel_size: float = 0.0015
+    trunc_voxels: float = 2.5  # a wider band thickens objects where rays graze them
     depth_max: float = 1.2
     weight_threshold: float = 2.0
     cut_height: float = 0.004  # below this the object blurs into the table; closed flat instead
     max_triangles: int = 40000  # decimation budget (0 = keep all)
-    refine_poses: bool = True
+    refine_poses: bool = False  # frame-to-model ICP; not yet reliable (see the closing note)
     icp_distance: float = 0.01
     margin: float = 0.01  # around the object's footprint when masking frames
     min_confidence: int = 2  # LiDAR confidence below this is not fused (edges, flying pixels)
@@ -103,8 +103,9 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     )
     if len(mesh.faces) == 0:
         raise InputError(capture.root, "the object's depth fused into no surface")
-    mesh = repair(close_on_table(mesh, params.cut_height))
-    mesh = decimate(mesh, params.max_triangles)
+    mesh = solid_mesh(mesh, params.voxel_size, params.cut_height)
+    simplified = decimate(mesh, params.max_triangles)
+    mesh = simplified if simplified.is_watertight else mesh  # never trade closedness for size
     # Object frame: the bounding-box centre on the table plane, z up along the table normal.
     low, high = mesh.bounds
     centre = make_pose(t=[(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0.0])
@@ -146,7 +147,8 @@ def _given_mesh(path: Path, scale: float, out_dir: Path, rec) -> None:
         "triangles": len(loaded.faces),
     }
     (out_dir / "object.json").write_text(json.dumps(info, indent=2))
-    colors = np.asarray(loaded.visual.to_color().vertex_colors)[:, :3] if loaded.visual else None
+    visual = loaded.visual.to_color() if hasattr(loaded.visual, "to_color") else loaded.visual
+    colors = np.asarray(visual.vertex_colors)[:, :3]
     viz.log_mesh(rec, "object/mesh", loaded.vertices, loaded.faces, colors)
 
 

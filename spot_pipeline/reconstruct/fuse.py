@@ -8,6 +8,8 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 import trimesh
+from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from spot_pipeline.geometry import invert, transform_points
 
@@ -65,38 +67,85 @@ def extract_mesh(volume: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float)
     return trimesh.Trimesh(vertices, np.asarray(mesh.triangles), vertex_colors=colors, process=True)
 
 
-def largest_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Keep the connected component with the most faces."""
+def main_components(mesh: trimesh.Trimesh, min_fraction: float = 0.01) -> trimesh.Trimesh:
+    """Drop the specks: keep components with at least min_fraction of the largest one's faces
+    (a thin stem or handle the depth cannot resolve may split one object into parts)."""
     parts = mesh.split(only_watertight=False)
-    return max(parts, key=lambda m: len(m.faces)) if len(parts) > 1 else mesh
+    if len(parts) <= 1:
+        return mesh
+    largest = max(len(p.faces) for p in parts)
+    return trimesh.util.concatenate([p for p in parts if len(p.faces) >= min_fraction * largest])
 
 
-def close_on_table(mesh_Tab: trimesh.Trimesh, cut_height: float) -> trimesh.Trimesh:
-    """Cut the mesh just above the table (where table and object blur) and close it flat at z = 0.
+def solid_mesh(surface_Tab: trimesh.Trimesh, pitch: float, cut_height: float) -> trimesh.Trimesh:
+    """A watertight mesh of the solid the fused surface encloses, closed flat on the table (z = 0).
 
-    The cut cap is triangulated by trimesh; its vertices are then lowered onto the table plane,
-    so the side walls run down to the table and the bottom is flat.
+    The surface above `cut_height` (below it object and table blur) is voxelised and closed
+    (small gaps), its lowest ring is extruded down to the table, the enclosed volume is filled,
+    and the boundary of that solid is meshed by marching cubes on its signed distance. A hole the
+    scan never saw stays open as a cavity, but the result is always a closed surface.
     """
-    colors = mesh_Tab.visual.vertex_colors
-    sliced = mesh_Tab.slice_plane([0, 0, cut_height], [0, 0, 1], cap=True)
-    vertices = sliced.vertices.copy()
-    on_cap = np.abs(vertices[:, 2] - cut_height) < 1e-6
-    vertices[on_cap, 2] = 0.0
-    # Colours: nearest original vertex (the slice adds vertices on the cut).
-    from scipy.spatial import cKDTree
-
-    _, nearest = cKDTree(mesh_Tab.vertices).query(sliced.vertices)
-    return trimesh.Trimesh(vertices, sliced.faces, vertex_colors=np.asarray(colors)[nearest], process=True)
-
-
-def repair(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Merge duplicates, drop degenerate faces, fix winding and fill small holes."""
-    mesh.merge_vertices()
-    mesh.update_faces(mesh.nondegenerate_faces())
-    mesh.remove_unreferenced_vertices()
-    trimesh.repair.fix_normals(mesh)
-    trimesh.repair.fill_holes(mesh)
+    count = int(min(max(surface_Tab.area / (0.5 * pitch) ** 2, 1e4), 3e6))
+    points, _ = trimesh.sample.sample_surface(surface_Tab, count, seed=0)
+    points = points[points[:, 2] > cut_height]
+    # Voxel centres at origin + index · pitch; z is placed so that a face between layers is z = 0.
+    origin = np.floor(points.min(axis=0) / pitch) * pitch - 3 * pitch
+    origin[2] = -2.5 * pitch
+    index = np.floor((points - origin) / pitch + 0.5).astype(int)
+    dims = index.max(axis=0) + 4
+    surface = np.zeros(dims, bool)
+    surface[tuple(index.T)] = True
+    surface = ndimage.binary_closing(surface, ndimage.generate_binary_structure(3, 1), border_value=0)
+    table, cut = 3, int(np.ceil((cut_height - origin[2]) / pitch))
+    footprint = ndimage.binary_fill_holes(surface[:, :, cut : cut + 2].any(axis=2))
+    surface[:, :, table : cut + 1] |= footprint[:, :, None]
+    solid = ndimage.binary_fill_holes(surface)
+    sdf = (
+        np.where(
+            solid,
+            -(ndimage.distance_transform_edt(solid) - 0.5),
+            ndimage.distance_transform_edt(~solid) - 0.5,
+        )
+        * pitch
+    )
+    mesh = _marching_cubes(sdf, pitch)
+    mesh.vertices += origin
+    _, nearest = cKDTree(surface_Tab.vertices).query(mesh.vertices)
+    mesh.visual.vertex_colors = np.asarray(surface_Tab.visual.vertex_colors)[nearest]
     return mesh
+
+
+def _marching_cubes(sdf: np.ndarray, pitch: float) -> trimesh.Trimesh:
+    """Zero level set of a dense SDF (metres, grid index · pitch) through open3d's VoxelBlockGrid."""
+    block = 8
+    volume = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"),
+        attr_dtypes=(o3c.float32, o3c.float32),
+        attr_channels=((1), (1)),
+        voxel_size=pitch,
+        block_resolution=block,
+        block_count=int(np.prod(np.ceil(np.array(sdf.shape) / block) + 1)),
+    )
+    blocks = np.stack(
+        np.meshgrid(*[np.arange(int(np.ceil(n / block))) for n in sdf.shape], indexing="ij"), axis=-1
+    ).reshape(-1, 3)
+    volume.hashmap().activate(o3c.Tensor(blocks.astype(np.int32)))
+    coords, flat = volume.voxel_coordinates_and_flattened_indices()
+    ijk = np.round(coords.numpy() / pitch).astype(int)
+    inside = np.all(ijk < np.array(sdf.shape), axis=1)
+    values = np.full(len(ijk), 1.0, np.float32)  # beyond the grid: outside
+    values[inside] = np.clip(sdf[tuple(ijk[inside].T)] / (3 * pitch), -1, 1)
+    tsdf = volume.attribute("tsdf").reshape((-1,))
+    weight = volume.attribute("weight").reshape((-1,))
+    order = flat.numpy().astype(np.int64)
+    tsdf_values = np.zeros(tsdf.shape[0], np.float32)
+    tsdf_values[order] = values
+    tsdf[:] = o3c.Tensor(tsdf_values)
+    weights = np.zeros(weight.shape[0], np.float32)
+    weights[order] = 1.0
+    weight[:] = o3c.Tensor(weights)
+    legacy = volume.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
+    return trimesh.Trimesh(np.asarray(legacy.vertices), np.asarray(legacy.triangles), process=True)
 
 
 def decimate(mesh: trimesh.Trimesh, max_triangles: int) -> trimesh.Trimesh:
@@ -127,6 +176,6 @@ def fuse_frames(
     mesh = extract_mesh(volume, weight_threshold)
     if len(mesh.faces) == 0:
         return mesh
-    mesh = largest_component(mesh)
+    mesh = main_components(mesh)
     mesh.vertices = transform_points(X_TabW, mesh.vertices)
     return mesh

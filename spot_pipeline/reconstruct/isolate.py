@@ -75,6 +75,7 @@ def isolate_object(
     plane_threshold: float = 0.005,
     min_height: float = 0.008,
     cluster_eps: float = 0.012,
+    merge_distance: float = 0.03,
     prompt: dict | None = None,
 ) -> ObjectRegion:
     """Table plane and the object above it: the prompted cluster, or the largest near the orbit centre.
@@ -113,8 +114,9 @@ def isolate_object(
     sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(candidates))
     labels = np.asarray(sub.cluster_dbscan(cluster_eps, min_points=10))
     chosen = _choose_cluster(candidates, labels, capture, X_WTab, prompt)
-    object_points = candidates[labels == chosen]
-    object_colors = colors[labels == chosen]
+    member = _grow_cluster(candidates, labels, chosen, merge_distance)
+    object_points = candidates[member]
+    object_colors = colors[member]
     hull = cv2.convexHull(object_points[:, :2].astype(np.float32)).reshape(-1, 2).astype(np.float64)
     # Re-centre the table frame under the footprint.
     centre_xy = (object_points[:, :2].min(0) + object_points[:, :2].max(0)) / 2
@@ -126,6 +128,25 @@ def isolate_object(
         object_points - [*centre_xy, 0.0],
         object_colors,
     )
+
+
+def _grow_cluster(points: np.ndarray, labels: np.ndarray, chosen: int, merge_distance: float) -> np.ndarray:
+    """The chosen cluster plus every cluster within merge_distance of it (a spout, leaves, a handle
+    that the depth noise split off), grown until nothing more joins."""
+    from scipy.spatial import cKDTree
+
+    member = labels == chosen
+    while True:
+        tree = cKDTree(points[member])
+        joined = {
+            int(label)
+            for label in np.unique(labels[~member])
+            if label >= 0
+            and np.isfinite(tree.query(points[labels == label], distance_upper_bound=merge_distance)[0]).any()
+        }
+        if not joined:
+            return member
+        member |= np.isin(labels, list(joined))
 
 
 def _choose_cluster(
