@@ -90,8 +90,8 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         if len(first.faces) == 0:
             raise InputError(capture.root, "the object's depth fused into no surface")
         points = []
-        for depth, rgb, K, X in masked(X_WC, "refine", with_table=True):
-            points.append((transform_points(X, backproject(K, depth)), rgb[depth > 0]))
+        for depth, _, K, X in masked(X_WC, "refine", with_table=True):
+            points.append(transform_points(X, backproject(K, depth)))
         X_WC, refinement = refine_poses(first, points, X_WC, params.icp_distance)
     mesh = fuse_frames(
         masked(X_WC, "fuse"),
