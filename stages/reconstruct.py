@@ -40,6 +40,9 @@ class Params:
     max_triangles: int = 40000  # decimation budget (0 = keep all)
     refine_poses: bool = False  # frame-to-model ICP; not yet reliable (see the closing note)
     icp_distance: float = 0.01
+    refine_prior_deg: float = 0.5  # how far a correction may turn a camera before the prior resists
+    refine_prior_mm: float = 5.0
+    refine_smooth_frames: float = 3.0  # drift is slow: corrections are smoothed over this many frames
     margin: float = 0.01  # around the object's footprint when masking frames
     min_confidence: int = 2  # LiDAR confidence below this is not fused (edges, flying pixels)
     edge_jump: float = 0.01  # depth steps to a neighbour above this mark edge pixels, not fused
@@ -92,7 +95,15 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         points = []
         for depth, _, K, X in masked(X_WC, "refine", with_table=True):
             points.append(transform_points(X, backproject(K, depth)))
-        X_WC, refinement = refine_poses(first, points, X_WC, params.icp_distance)
+        X_WC, refinement = refine_poses(
+            first,
+            points,
+            X_WC,
+            params.icp_distance,
+            prior_deg=params.refine_prior_deg,
+            prior_m=params.refine_prior_mm / 1000,
+            smooth_frames=params.refine_smooth_frames,
+        )
     mesh = fuse_frames(
         masked(X_WC, "fuse"),
         params.voxel_size,
