@@ -6,36 +6,15 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import trimesh
 
-from spot_pipeline.synth.writers.folder import FolderWriter
+from spot_pipeline.bench.cache import write_random_capture
 
 TESTS_DIR = Path(__file__).parent
 sys.path.insert(0, str(TESTS_DIR))
 
 ENGINE_STAGES = ["engine_stages.frames", "engine_stages.size", "engine_stages.combine", "engine_stages.total"]
-
-
-def write_folder_capture(path: Path, n_frames: int, seed: int, size=(8, 6)) -> Path:
-    """A plain-folder RGB-D capture (rgb/, depth/, intrinsics.json, poses.txt) with random content."""
-    rng = np.random.default_rng(seed)
-    w, h = size
-    writer = FolderWriter(path, 30.0, size, size)
-    K = np.array([[10.0, 0, w / 2], [0, 10.0, h / 2], [0, 0, 1]])
-    for i in range(n_frames):
-        writer.add_frame(
-            i,
-            i / 30.0,
-            rng.integers(0, 255, (h, w, 3), np.uint8),
-            rng.uniform(0.3, 0.9, (h, w)),
-            None,
-            K,
-            np.eye(4),
-        )
-    writer.close()
-    return path
 
 
 def write_manifest(folder: Path, **extra) -> None:
@@ -53,9 +32,9 @@ def write_manifest(folder: Path, **extra) -> None:
 
 def make_capture_folder(folder: Path) -> Path:
     """Two demos, one object scan and one mesh, with a manifest."""
-    write_folder_capture(folder / "demos" / "demo_a", 5, seed=1)
-    write_folder_capture(folder / "demos" / "demo_b", 4, seed=2)
-    write_folder_capture(folder / "scans" / "thing_scan", 3, seed=3)
+    write_random_capture(folder / "demos" / "demo_a", 5, (8, 6), seed=1)
+    write_random_capture(folder / "demos" / "demo_b", 4, (8, 6), seed=2)
+    write_random_capture(folder / "scans" / "thing_scan", 3, (8, 6), seed=3)
     (folder / "meshes").mkdir(parents=True)
     trimesh.creation.box((0.1, 0.2, 0.3)).export(folder / "meshes" / "box.ply")
     write_manifest(folder)

@@ -64,53 +64,41 @@ def test_scanned_meshes_match_ground_truth(scan_folder):
         assert published.is_file()
 
 
-def test_given_mesh_keeps_its_frame_and_is_scaled_by_units(tmp_path):
+def _folder_with_mug_in_mm(tmp_path: Path) -> tuple[Path, trimesh.Trimesh]:
+    """A tiny folder whose manifest gives the meshes; and the mug scaled to millimetres."""
     folder = tmp_path / "f"
-    generate(
-        SynthConfig(
-            "mug-on-coaster",
-            demos=1,
-            seed=2,
-            objects="mesh",
-            rgb_size=(96, 72),
-            depth_size=(48, 36),
-            fps=5.0,
-            duration=1.0,
-        ),
-        folder,
+    config = SynthConfig(
+        "mug-on-coaster",
+        demos=1,
+        seed=2,
+        objects="mesh",
+        rgb_size=(96, 72),
+        depth_size=(48, 36),
+        fps=5.0,
+        duration=1.0,
     )
+    generate(config, folder)
     mug = trimesh.load(folder / "meshes" / "mug.ply")
     mug.apply_scale(1000.0)
+    return folder, mug
+
+
+def test_given_mesh_keeps_its_frame_and_is_scaled_by_units(tmp_path):
+    folder, mug = _folder_with_mug_in_mm(tmp_path)
     mug.export(folder / "meshes" / "mug_mm.obj")
     manifest = folder / "spot.yaml"
     manifest.write_text(
         manifest.read_text().replace("meshes/mug.ply, units: m", "meshes/mug_mm.obj, units: mm")
     )
-    results = _reconstruct(folder)
-    mesh, info = results["mug"]
+    mesh, info = _reconstruct(folder)["mug"]
     truth = trimesh.load(folder / "gt" / "meshes" / "mug.ply")
     assert info["source"] == "given" and info["scale"] == 0.001
     assert np.allclose(mesh.bounds, truth.bounds, atol=1e-6)
 
 
 def test_given_mesh_in_wrong_units_is_reported(tmp_path):
-    folder = tmp_path / "f"
-    generate(
-        SynthConfig(
-            "mug-on-coaster",
-            demos=1,
-            seed=2,
-            objects="mesh",
-            rgb_size=(96, 72),
-            depth_size=(48, 36),
-            fps=5.0,
-            duration=1.0,
-        ),
-        folder,
-    )
-    mug = trimesh.load(folder / "meshes" / "mug.ply")
-    mug.apply_scale(1000.0)  # millimetres, but the manifest says metres
-    mug.export(folder / "meshes" / "mug.ply")
+    folder, mug = _folder_with_mug_in_mm(tmp_path)
+    mug.export(folder / "meshes" / "mug.ply")  # millimetres, but the manifest says metres
     plan = runner.make_plan(folder, until="reconstruct")
     outcome = next(o for o in runner.run_plan(plan) if o.subject == "mug")
     assert isinstance(outcome.error, InputError)

@@ -15,7 +15,8 @@ from spot_pipeline.synth.writers.folder import FolderWriter
 WORKLOAD = ["spot_pipeline.bench.workload.decode", "spot_pipeline.bench.workload.summarise"]
 
 
-def _write_capture(path: Path, frames: int, size: tuple[int, int], seed: int) -> None:
+def write_random_capture(path: Path, frames: int, size: tuple[int, int], seed: int) -> Path:
+    """A plain-folder capture of random RGB and depth (0.2–2 m), static camera: engine workload."""
     rng = np.random.default_rng(seed)
     w, h = size
     writer = FolderWriter(path, 30.0, size, size)
@@ -31,12 +32,13 @@ def _write_capture(path: Path, frames: int, size: tuple[int, int], seed: int) ->
             np.eye(4),
         )
     writer.close()
+    return path
 
 
 def make_folder(root: Path, demos: int, frames: int, size: tuple[int, int]) -> Path:
     """A capture folder of plain-folder demos with random frames and two given meshes."""
     for d in range(demos):
-        _write_capture(root / f"demo_{d:03d}", frames, size, seed=d)
+        write_random_capture(root / f"demo_{d:03d}", frames, size, seed=d)
     (root / "meshes").mkdir()
     trimesh.creation.box((0.1, 0.1, 0.1)).export(root / "meshes" / "a.ply")
     trimesh.creation.cylinder(0.05, 0.1).export(root / "meshes" / "b.ply")
