@@ -198,7 +198,7 @@ def synth(
     console.print(f"wrote {len(summary['captures'])} captures to {out}; run: spot-pipeline run {out}")
 
 
-BENCHMARKS = ("cache", "synth", "ingest")
+BENCHMARKS = ("cache", "synth", "ingest", "reconstruct")
 
 
 @app.command()
@@ -217,10 +217,14 @@ def bench(
         from spot_pipeline.bench.synth import bench_synth
 
         result = bench_synth()
-    else:
+    elif name == "ingest":
         from spot_pipeline.bench.ingest import bench_ingest
 
         result = bench_ingest()
+    else:
+        from spot_pipeline.bench.reconstruct import bench_reconstruct
+
+        result = bench_reconstruct()
     text = json.dumps(result, indent=2)
     if out is not None:
         out.write_text(text + "\n")

@@ -8,17 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from scipy.spatial import cKDTree
 
 from spot_pipeline import runner
 from spot_pipeline.errors import InputError
+from spot_pipeline.metrics import chamfer
 from spot_pipeline.synth.generate import SynthConfig, generate
-
-
-def chamfer_mm(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 20000) -> float:
-    """Symmetric mean Chamfer distance between two surfaces, in millimetres."""
-    pa, pb = trimesh.sample.sample_surface(a, n, seed=1)[0], trimesh.sample.sample_surface(b, n, seed=2)[0]
-    return float((cKDTree(pb).query(pa)[0].mean() + cKDTree(pa).query(pb)[0].mean()) / 2 * 1000)
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +51,7 @@ def test_scanned_meshes_match_ground_truth(scan_folder):
         mesh.apply_transform(np.linalg.inv(X_WO_true) @ np.array(info["X_WO"]))  # the known frame transform
         assert mesh.is_watertight, name
         # Issue 5 asks for < 3 mm; the mug's unseen inner walls keep it near 3 mm for now.
-        assert chamfer_mm(mesh, truth) < 4.0, name
+        assert chamfer(mesh, truth)[0] < 0.004, name
         error = np.abs(mesh.extents - truth.extents)
         assert np.all(error < np.maximum(0.08 * truth.extents, 0.002)), (name, mesh.extents / truth.extents)
         published = scan_folder / "spot-out" / "meshes" / f"{name}.ply"

@@ -13,6 +13,7 @@ import pytest
 import trimesh
 from minimal_readers import read_r3d, read_stray
 
+from spot_pipeline.metrics import mask_iou
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.meshes import OBJECTS
 from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
@@ -34,10 +35,6 @@ def _render_mask(mesh: trimesh.Trimesh, X_CO: np.ndarray, K: np.ndarray, size) -
         o3d.core.Tensor(K), o3d.core.Tensor(X_CO), *size
     )  # extrinsic maps object (= world) to camera
     return np.isfinite(scene.cast_rays(rays)["t_hit"].numpy())
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / max((a | b).sum(), 1))
 
 
 @pytest.mark.parametrize("fmt", ["stray", "r3d"])
@@ -120,7 +117,7 @@ def test_mesh_rendered_at_pose_reproduces_mask(synth_folders):
         for key, mask_dir, size in (("K_depth", "masks", (160, 120)), ("K_rgb", "masks_rgb", (320, 240))):
             rendered = _render_mask(mesh, poses[f"X_CO_{role}"][0], np.array(info[key]), size)
             truth = cv2.imread(str(gt / mask_dir / "000000.png"), cv2.IMREAD_UNCHANGED) == instance
-            assert iou(rendered, truth) > 0.95, (role, key)
+            assert mask_iou(rendered, truth) > 0.95, (role, key)
 
 
 def test_ground_truth_events_and_scans(synth_folders):
