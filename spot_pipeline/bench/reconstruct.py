@@ -41,12 +41,12 @@ def bench_reconstruct(
             plan = runner.make_plan(
                 folder, overrides={"reconstruct": overrides} if overrides else None, until="reconstruct"
             )
-            runner.run_plan(plan)
+            errors = {o.subject: str(o.error) for o in runner.run_plan(plan) if o.error is not None}
             for node in plan.nodes:
                 if node.stage.name != "reconstruct":
                     continue
                 if not plan.cache.has("reconstruct", node.key):
-                    results.append({"task": task, "object": node.subject, "failed": True})
+                    results.append({"task": task, "object": node.subject, "failed": errors.get(node.subject)})
                     continue
                 entry = plan.cache.entry_dir("reconstruct", node.key)
                 record = json.loads((entry / "manifest.json").read_text())
