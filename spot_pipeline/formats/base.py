@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from spot_pipeline.errors import InputError
-from spot_pipeline.geometry import is_rigid
+from spot_pipeline.geometry import is_rigid, pose_from_quat
 
 
 @dataclass
@@ -63,6 +63,15 @@ def check_pose(X: np.ndarray, where: Path, frame: int) -> InputError | None:
     if not is_rigid(X, atol=1e-3):
         return InputError(where, f"frame {frame}: pose is not a rigid transform")
     return None
+
+
+def poses_from_quaternions(q_xyzw: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N, 4, 4) from stored quaternions and translations, and which quaternions were bad
+    (not finite or not unit: a non-rigid pose); those frames get I, to be reported per frame."""
+    q = np.array(q_xyzw, dtype=np.float64)
+    bad = ~np.isfinite(q).all(axis=1) | (np.abs(np.linalg.norm(q, axis=1) - 1) > 1e-3)
+    q[bad] = [0, 0, 0, 1]
+    return pose_from_quat(q, t), bad
 
 
 def check_image(image: np.ndarray | None, size: tuple[int, int], where: Path, what: str) -> InputError | None:

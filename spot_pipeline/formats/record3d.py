@@ -21,8 +21,9 @@ from spot_pipeline.formats.base import (
     check_pose,
     check_timestamps,
     clean_depth,
+    poses_from_quaternions,
 )
-from spot_pipeline.geometry import camera_gl_to_cv, pose_from_quat
+from spot_pipeline.geometry import camera_gl_to_cv
 
 REQUIRED_KEYS = ("w", "h", "dw", "dh", "K", "poses")
 
@@ -60,10 +61,8 @@ class Record3DCapture(CaptureSource):
         poses = np.asarray(meta["poses"], dtype=np.float64)
         if poses.ndim != 2 or poses.shape[1] != 7 or len(poses) == 0:
             raise InputError(where, "poses must be a list of [qx, qy, qz, qw, tx, ty, tz]")
-        q = poses[:, :4].copy()
-        self._bad_quaternion = ~np.isfinite(q).all(axis=1) | (np.abs(np.linalg.norm(q, axis=1) - 1) > 1e-3)
-        q[self._bad_quaternion] = [0, 0, 0, 1]  # reported per frame, not converted
-        self.poses = camera_gl_to_cv(pose_from_quat(q, poses[:, 4:]))
+        X_WC_gl, self._bad_quaternion = poses_from_quaternions(poses[:, :4], poses[:, 4:])
+        self.poses = camera_gl_to_cv(X_WC_gl)
         n = len(poses)
         self.fps = float(meta.get("fps") or 30.0)
         timestamps = np.asarray(meta.get("frameTimestamps") or np.arange(n) / self.fps, dtype=np.float64)

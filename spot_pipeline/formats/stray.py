@@ -19,8 +19,8 @@ from spot_pipeline.formats.base import (
     check_pose,
     check_timestamps,
     clean_depth,
+    poses_from_quaternions,
 )
-from spot_pipeline.geometry import pose_from_quat
 
 POSE_COLUMNS = ("timestamp", "frame", "x", "y", "z", "qx", "qy", "qz", "qw")
 INTRINSIC_COLUMNS = ("fx", "fy", "cx", "cy")
@@ -80,10 +80,10 @@ class StrayCapture(CaptureSource):
         check_timestamps(odometry["timestamp"], self._odometry_path)
         self.frame_ids = [int(i) for i in ids]
         self.timestamps = odometry["timestamp"]
-        q = np.stack([odometry[c] for c in ("qx", "qy", "qz", "qw")], axis=1)
-        self._bad_quaternion = ~np.isfinite(q).all(axis=1) | (np.abs(np.linalg.norm(q, axis=1) - 1) > 1e-3)
-        q[self._bad_quaternion] = [0, 0, 0, 1]  # reported per frame below, not converted
-        self.poses = pose_from_quat(q, np.stack([odometry[c] for c in ("x", "y", "z")], axis=1))
+        self.poses, self._bad_quaternion = poses_from_quaternions(
+            np.stack([odometry[c] for c in ("qx", "qy", "qz", "qw")], axis=1),
+            np.stack([odometry[c] for c in ("x", "y", "z")], axis=1),
+        )
         self.per_frame_K = None
         if all(c in odometry for c in INTRINSIC_COLUMNS):
             self.per_frame_K = np.tile(np.eye(3), (len(ids), 1, 1))
