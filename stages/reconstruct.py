@@ -32,9 +32,10 @@ PUBLISH = {"mesh.ply": "meshes/{subject}.ply", "object.json": "meshes/{subject}.
 class Params:
     """Parameters of the reconstruct stage."""
 
-    voxel_size: float = 0.0015
+    voxel_size: float = 0.0015  # the finest voxel; large objects get coarser ones (below)
+    max_voxels_across: int = 120  # voxel = max(voxel_size, object size / this)
     trunc_voxels: float = 2.5  # a wider band thickens objects where rays graze them
-    depth_max: float = 1.2
+    depth_max: float = 2.0  # scans of large objects are taken from further away
     weight_threshold: float = 2.0
     cut_height: float = 0.004  # below this the object blurs into the table; closed flat instead
     max_triangles: int = 40000  # decimation budget (0 = keep all)
@@ -79,12 +80,14 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
                 mask = region_mask(region, depth, frame.K, X, params.margin, raster=raster, ring=ring)
             yield np.where(mask, depth, 0.0), frame.rgb, frame.K, X
 
+    size = max(float(np.ptp(region.footprint, axis=0).max()), region.height)
+    voxel = max(params.voxel_size, size / params.max_voxels_across)
     X_WC = capture.X_WC.copy()
     refinement = None
     if params.refine_poses:
         first = fuse_frames(
             masked(X_WC, "fuse", with_table=True),
-            params.voxel_size,
+            voxel,
             params.depth_max,
             params.trunc_voxels,
             params.weight_threshold,
@@ -106,7 +109,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         )
     mesh = fuse_frames(
         masked(X_WC, "fuse"),
-        params.voxel_size,
+        voxel,
         params.depth_max,
         params.trunc_voxels,
         params.weight_threshold,
@@ -114,7 +117,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     )
     if len(mesh.faces) == 0:
         raise InputError(capture.root, "the object's depth fused into no surface")
-    mesh = solid_mesh(mesh, params.voxel_size, params.cut_height)
+    mesh = solid_mesh(mesh, voxel, params.cut_height)
     simplified = decimate(mesh, params.max_triangles)
     mesh = simplified if simplified.is_watertight else mesh  # never trade closedness for size
     # Object frame: the bounding-box centre on the table plane, z up along the table normal.
@@ -130,6 +133,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         "extents_m": mesh.extents.tolist(),
         "watertight": bool(mesh.is_watertight),
         "triangles": len(mesh.faces),
+        "voxel_m": voxel,
         "frames": len(capture),
         "pose_refinement": refinement,
     }

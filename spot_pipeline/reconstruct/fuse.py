@@ -49,13 +49,22 @@ def integrate(
     trunc_voxels: float,
 ) -> None:
     """Fuse one frame (depth in metres, 0 = skip) seen from X_WC into the volume."""
+    if not np.any((depth > 0) & (depth < depth_max)):
+        return  # nothing of the object in view
     depth_image = o3d.t.geometry.Image(np.ascontiguousarray(depth[:, :, None], dtype=np.float32))
     color_image = o3d.t.geometry.Image(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0)
     intrinsic = o3c.Tensor(K, o3c.float64)
     extrinsic = o3c.Tensor(invert(X_WC), o3c.float64)
-    blocks = volume.compute_unique_block_coordinates(
-        depth_image, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels
-    )
+    try:
+        blocks = volume.compute_unique_block_coordinates(
+            depth_image, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels
+        )
+    except RuntimeError as exc:
+        # open3d samples the depth sparsely to find blocks; a frame with only a few object
+        # pixels can touch none, and open3d raises rather than returning nothing.
+        if "No block is touched" in str(exc):
+            return
+        raise
     volume.integrate(blocks, depth_image, color_image, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
 
 
