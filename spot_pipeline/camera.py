@@ -45,9 +45,12 @@ def backproject(K: np.ndarray, depth: np.ndarray, mask: np.ndarray | None = None
     return np.stack([x, y, z], axis=-1)
 
 
-def pixel_grid(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """u and v coordinates of every pixel centre, each (H, W)."""
-    return np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+def parse_size(text: str) -> tuple[int, int]:
+    """(W, H) from "WIDTHxHEIGHT"; ValueError when it is not two positive integers."""
+    w, h = (int(v) for v in text.lower().split("x"))
+    if w <= 0 or h <= 0:
+        raise ValueError(text)
+    return w, h
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:

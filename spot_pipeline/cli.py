@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from spot_pipeline import runner
+from spot_pipeline.camera import parse_size
 from spot_pipeline.dag import load_pipeline
 from spot_pipeline.errors import InputError, StageError
 from spot_pipeline.executors import make_executor
@@ -140,7 +141,7 @@ def inspect(
 
 def _size(text: str, option: str) -> tuple[int, int]:
     try:
-        w, h = (int(v) for v in text.lower().split("x"))
+        w, h = parse_size(text)
     except ValueError:
         raise InputError(None, f"{option} {text}: expected WIDTHxHEIGHT, e.g. 640x480") from None
     if w < 16 or h < 16:

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from spot_pipeline import progress, viz
-from spot_pipeline.camera import backproject, scale_intrinsics
+from spot_pipeline.camera import backproject, parse_size, scale_intrinsics
 from spot_pipeline.capture import CAPTURE_FILE, Capture, CaptureWriter, Frame
 from spot_pipeline.errors import InputError
 from spot_pipeline.formats import open_capture
@@ -46,10 +46,9 @@ def working_size(
     if resolution == "rgb":
         return rgb_size
     try:
-        w, h = (int(v) for v in resolution.lower().split("x"))
+        return parse_size(resolution)
     except ValueError:
         raise InputError(where, f"ingest.resolution {resolution!r}: expected depth, rgb or WxH") from None
-    return w, h
 
 
 def align(
