@@ -20,3 +20,13 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two boolean masks (0 when both are empty)."""
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 0.0
+
+
+def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+    """The rigid X (4, 4) with X · a ≈ b for points (N, 3) (Kabsch), and the mean residual."""
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((b - cb).T @ (a - ca))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = R, cb - R @ ca
+    return X, float(np.linalg.norm(a @ R.T + X[:3, 3] - b, axis=1).mean())

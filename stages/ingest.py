@@ -112,6 +112,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
             "rgb_size": list(source.rgb_size),
             "depth_size": list(source.depth_size),
             "fps": source.fps,
+            "has_poses": source.has_poses,
             "min_confidence": params.min_confidence,
             "source_frames": len(source),
             "dropped": dropped,

@@ -11,25 +11,29 @@ import trimesh
 
 from spot_pipeline import runner
 from spot_pipeline.errors import InputError
-from spot_pipeline.metrics import chamfer
+from spot_pipeline.metrics import chamfer, rigid_fit
 from spot_pipeline.synth.generate import SynthConfig, generate
+
+
+def _scan_folder(folder: Path, **overrides) -> Path:
+    """The two object scans of mug-on-coaster at LiDAR resolution (no demos)."""
+    config = dict(demos=0, seed=5, rgb_size=(320, 240), depth_size=(256, 192), scan_frames=60)
+    generate(SynthConfig("mug-on-coaster", **{**config, **overrides}), folder)
+    return folder
 
 
 @pytest.fixture(scope="module")
 def scan_folder(tmp_path_factory) -> Path:
-    """The two object scans of mug-on-coaster at LiDAR resolution (no demos)."""
-    folder = tmp_path_factory.mktemp("scans")
-    generate(
-        SynthConfig(
-            "mug-on-coaster", demos=0, seed=5, rgb_size=(320, 240), depth_size=(256, 192), scan_frames=90
-        ),
-        folder,
+    """Scans with the default odometry drift (4 mm / 0.25°)."""
+    return _scan_folder(tmp_path_factory.mktemp("scans"))
+
+
+def _reconstruct(
+    folder: Path, overrides: dict | None = None
+) -> dict[str, tuple[trimesh.Trimesh, dict, Path]]:
+    plan = runner.make_plan(
+        folder, overrides={"reconstruct": overrides} if overrides else None, until="reconstruct"
     )
-    return folder
-
-
-def _reconstruct(folder: Path) -> dict[str, tuple[trimesh.Trimesh, dict]]:
-    plan = runner.make_plan(folder, until="reconstruct")
     outcomes = runner.run_plan(plan)
     assert all(o.status in ("computed", "cached") for o in outcomes), [str(o.error) for o in outcomes]
     out = {}
@@ -39,23 +43,61 @@ def _reconstruct(folder: Path) -> dict[str, tuple[trimesh.Trimesh, dict]]:
             out[node.subject] = (
                 trimesh.load(entry / "mesh.ply"),
                 json.loads((entry / "object.json").read_text()),
+                entry,
             )
     return out
 
 
+def _errors(
+    folder: Path, name: str, mesh: trimesh.Trimesh, info: dict, X_trueW: np.ndarray | None = None
+) -> tuple[float, np.ndarray]:
+    """Chamfer distance (m) to the true mesh and the extent errors relative to the object's size.
+
+    X_trueW maps the reconstruction's world into the true one (identity: they are the same).
+    """
+    truth = trimesh.load(folder / "gt" / "meshes" / f"{name}.ply")
+    X_WO_true = np.load(folder / "gt" / f"{name}_scan" / "poses.npz")["X_WO_object"][0]
+    X_trueW = np.eye(4) if X_trueW is None else X_trueW
+    mesh = mesh.copy()
+    mesh.apply_transform(
+        np.linalg.inv(X_WO_true) @ X_trueW @ np.array(info["X_WO"])
+    )  # the known frame transform
+    return chamfer(mesh, truth)[0], np.abs(mesh.extents - truth.extents) / truth.extents.max()
+
+
 def test_scanned_meshes_match_ground_truth(scan_folder):
-    results = _reconstruct(scan_folder)
-    for name, (mesh, info) in results.items():
-        truth = trimesh.load(scan_folder / "gt" / "meshes" / f"{name}.ply")
-        X_WO_true = np.load(scan_folder / "gt" / f"{name}_scan" / "poses.npz")["X_WO_object"][0]
-        mesh.apply_transform(np.linalg.inv(X_WO_true) @ np.array(info["X_WO"]))  # the known frame transform
+    for name, (mesh, info, _) in _reconstruct(scan_folder).items():
         assert mesh.is_watertight, name
-        # Issue 5 asks for < 3 mm; the mug's unseen inner walls keep it near 3 mm for now.
-        assert chamfer(mesh, truth)[0] < 0.004, name
-        error = np.abs(mesh.extents - truth.extents)
-        assert np.all(error < np.maximum(0.08 * truth.extents, 0.002)), (name, mesh.extents / truth.extents)
-        published = scan_folder / "spot-out" / "meshes" / f"{name}.ply"
-        assert published.is_file()
+        distance, size_error = _errors(scan_folder, name, mesh, info)
+        assert distance < 0.003, (name, distance)
+        assert np.all(size_error < 0.02), (name, size_error)
+        assert info["pose_refinement"]["object_mean_mm"] > 0
+        assert (scan_folder / "spot-out" / "meshes" / f"{name}.ply").is_file()
+
+
+def test_refinement_undoes_strong_odometry_drift(tmp_path):
+    folder = _scan_folder(tmp_path / "drift", drift_m=0.005, drift_deg=1.0)
+    unrefined = _reconstruct(folder, {"refine_poses": False})["mug"]
+    refined = _reconstruct(folder)["mug"]
+    before, _ = _errors(folder, "mug", *unrefined[:2])
+    after, _ = _errors(folder, "mug", *refined[:2])
+    assert after < 0.003 < before, (before, after)
+
+
+def test_scan_without_poses_is_reconstructed_by_structure_from_motion(tmp_path):
+    folder = _scan_folder(tmp_path / "sfm", fmt="folder", drift_m=0.0, drift_deg=0.0)
+    for poses in folder.glob("**/poses.txt"):
+        poses.unlink()
+    mesh, info, entry = _reconstruct(folder)["mug"]
+    assert info["estimated_poses"]["registered"] >= 50
+    # SfM has a world of its own: the rigid fit of its camera centres to the true ones maps it.
+    estimated = np.load(entry / "refined_X_WC.npy")[:, :3, 3]
+    true = np.load(folder / "gt" / "mug_scan" / "poses.npz")["X_WC"][:, :3, 3]
+    X_trueW, residual = rigid_fit(estimated, true)
+    assert residual < 0.01
+    distance, size_error = _errors(folder, "mug", mesh, info, X_trueW)
+    assert distance < 0.005, distance
+    assert np.all(size_error < 0.03), size_error
 
 
 def _folder_with_mug_in_mm(tmp_path: Path) -> tuple[Path, trimesh.Trimesh]:
@@ -84,7 +126,7 @@ def test_given_mesh_keeps_its_frame_and_is_scaled_by_units(tmp_path):
     manifest.write_text(
         manifest.read_text().replace("meshes/mug.ply, units: m", "meshes/mug_mm.obj, units: mm")
     )
-    mesh, info = _reconstruct(folder)["mug"]
+    mesh, info, _ = _reconstruct(folder)["mug"]
     truth = trimesh.load(folder / "gt" / "meshes" / "mug.ply")
     assert info["source"] == "given" and info["scale"] == 0.001
     assert np.allclose(mesh.bounds, truth.bounds, atol=1e-6)

@@ -1,4 +1,8 @@
-"""Reconstruct benchmark: every task object scanned, reconstructed and compared with the truth."""
+"""Reconstruct benchmark: task objects scanned, reconstructed and compared with the truth.
+
+Scenarios: ARKit-like drift (4 mm / 0.25°), strong drift (5 mm / 1°) with and without pose
+refinement, and scans without poses (structure from motion) in the plain folder format.
+"""
 
 from __future__ import annotations
 
@@ -10,71 +14,83 @@ import numpy as np
 import trimesh
 
 from spot_pipeline import runner
-from spot_pipeline.metrics import chamfer
+from spot_pipeline.metrics import chamfer, rigid_fit
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.tasks import TASKS
 
+SCENARIOS = {
+    "arkit-drift": {"drift_m": 0.004, "drift_deg": 0.25},
+    "strong-drift": {"drift_m": 0.005, "drift_deg": 1.0},
+    "strong-drift-unrefined": {"drift_m": 0.005, "drift_deg": 1.0, "overrides": {"refine_poses": False}},
+    "no-poses": {"drift_m": 0.0, "drift_deg": 0.0, "fmt": "folder", "tasks": ["mug-on-coaster"]},
+}
 
-def bench_reconstruct(
-    scan_frames: int = 60,
-    seed: int = 0,
-    drift_mm: float = 4.0,
-    drift_deg: float = 0.25,
-    overrides: dict | None = None,
-) -> dict:
-    """Chamfer, size ratio, watertightness, seconds and peak memory per object of every task."""
+
+def bench_reconstruct(scan_frames: int = 60, seed: int = 0, scenarios: list[str] | None = None) -> dict:
+    """Chamfer, size ratio, watertightness, seconds and peak memory per object and scenario."""
     results = []
-    for task in TASKS:
-        with tempfile.TemporaryDirectory() as tmp:
-            folder = Path(tmp)
-            generate(
-                SynthConfig(
-                    task,
-                    demos=0,
-                    seed=seed,
-                    scan_frames=scan_frames,
-                    drift_m=drift_mm / 1000,
-                    drift_deg=drift_deg,
-                ),
-                folder,
-            )
-            plan = runner.make_plan(
-                folder, overrides={"reconstruct": overrides} if overrides else None, until="reconstruct"
-            )
-            errors = {o.subject: str(o.error) for o in runner.run_plan(plan) if o.error is not None}
-            for node in plan.nodes:
-                if node.stage.name != "reconstruct":
-                    continue
-                if not plan.cache.has("reconstruct", node.key):
-                    results.append({"task": task, "object": node.subject, "failed": errors.get(node.subject)})
-                    continue
-                entry = plan.cache.entry_dir("reconstruct", node.key)
-                record = json.loads((entry / "manifest.json").read_text())
-                info = json.loads((entry / "out" / "object.json").read_text())
-                mesh = trimesh.load(entry / "out" / "mesh.ply")
-                truth = trimesh.load(folder / "gt" / "meshes" / f"{node.subject}.ply")
-                X_WO_true = np.load(folder / "gt" / f"{node.subject}_scan" / "poses.npz")["X_WO_object"][0]
-                mesh.apply_transform(np.linalg.inv(X_WO_true) @ np.array(info["X_WO"]))
-                distance, accuracy, completeness = (1000 * v for v in chamfer(mesh, truth))
-                results.append(
-                    {
-                        "task": task,
-                        "object": node.subject,
-                        "size_m": round(float(truth.extents.max()), 3),
-                        "chamfer_mm": round(distance, 2),
-                        "accuracy_mm": round(accuracy, 2),
-                        "completeness_mm": round(completeness, 2),
-                        "extent_ratio": [round(float(r), 3) for r in mesh.extents / truth.extents],
-                        "watertight": bool(mesh.is_watertight),
-                        "stage_s": record["wall_s"],
-                        "peak_rss_mb": record["peak_rss_mb"],
-                        "pose_refinement": info.get("pose_refinement"),
-                    }
-                )
+    for scenario in scenarios or list(SCENARIOS):
+        spec = dict(SCENARIOS[scenario])
+        overrides = spec.pop("overrides", None)
+        tasks = spec.pop("tasks", list(TASKS))
+        for task in tasks:
+            with tempfile.TemporaryDirectory() as tmp:
+                folder = Path(tmp)
+                generate(SynthConfig(task, demos=0, seed=seed, scan_frames=scan_frames, **spec), folder)
+                if spec.get("fmt") == "folder":
+                    for poses in folder.glob("**/poses.txt"):
+                        poses.unlink()
+                for row in _reconstruct_all(folder, overrides):
+                    results.append({"scenario": scenario, "task": task, **row})
     return {
         "benchmark": "reconstruct",
         "scan_frames": scan_frames,
-        "drift_mm": drift_mm,
-        "drift_deg": drift_deg,
+        "scenarios": SCENARIOS,
         "objects": results,
+    }
+
+
+def _reconstruct_all(folder: Path, overrides: dict | None) -> list[dict]:
+    plan = runner.make_plan(
+        folder, overrides={"reconstruct": overrides} if overrides else None, until="reconstruct"
+    )
+    errors = {o.subject: str(o.error) for o in runner.run_plan(plan) if o.error is not None}
+    rows = []
+    for node in plan.nodes:
+        if node.stage.name != "reconstruct":
+            continue
+        if not plan.cache.has("reconstruct", node.key):
+            rows.append({"object": node.subject, "failed": errors.get(node.subject)})
+            continue
+        entry = plan.cache.entry_dir("reconstruct", node.key)
+        rows.append(_compare(folder, node.subject, entry))
+    return rows
+
+
+def _compare(folder: Path, name: str, entry: Path) -> dict:
+    record = json.loads((entry / "manifest.json").read_text())
+    info = json.loads((entry / "out" / "object.json").read_text())
+    mesh = trimesh.load(entry / "out" / "mesh.ply")
+    truth = trimesh.load(folder / "gt" / "meshes" / f"{name}.ply")
+    gt = np.load(folder / "gt" / f"{name}_scan" / "poses.npz")
+    X_trueW = np.eye(4)
+    if info.get("estimated_poses"):  # SfM's own world: mapped by the fit of the camera centres
+        estimated = np.load(entry / "out" / "refined_X_WC.npy")[:, :3, 3]
+        X_trueW, _ = rigid_fit(estimated, gt["X_WC"][:, :3, 3])
+    mesh.apply_transform(np.linalg.inv(gt["X_WO_object"][0]) @ X_trueW @ np.array(info["X_WO"]))
+    distance, accuracy, completeness = (1000 * v for v in chamfer(mesh, truth))
+    size = float(truth.extents.max())
+    return {
+        "object": name,
+        "size_m": round(size, 3),
+        "chamfer_mm": round(distance, 2),
+        "accuracy_mm": round(accuracy, 2),
+        "completeness_mm": round(completeness, 2),
+        "extent_ratio": [round(float(r), 3) for r in mesh.extents / truth.extents],
+        "extent_error_of_size": round(float(np.abs(mesh.extents - truth.extents).max() / size), 4),
+        "watertight": bool(mesh.is_watertight),
+        "stage_s": record["wall_s"],
+        "peak_rss_mb": record["peak_rss_mb"],
+        "pose_refinement": info.get("pose_refinement"),
+        "estimated_poses": info.get("estimated_poses"),
     }

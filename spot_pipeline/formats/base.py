@@ -44,6 +44,7 @@ class CaptureSource:
         self.depth_size: tuple[int, int] = (0, 0)
         self.fps: float = 30.0
         self.frame_ids: list[int] = []
+        self.has_poses = True  # False: the poses are placeholders (identity) to be estimated
 
     def __len__(self) -> int:
         return len(self.frame_ids)

@@ -65,6 +65,7 @@ class FolderCapture(CaptureSource):
             self.poses = values.reshape(n, 4, 4)
         else:
             self.poses = np.tile(np.eye(4), (n, 1, 1))
+            self.has_poses = False
         first = cv2.imread(str(self.depth_files[0]), cv2.IMREAD_UNCHANGED)
         if first is None or first.ndim != 2:
             raise InputError(self.depth_files[0], "cannot read a single-channel depth image")

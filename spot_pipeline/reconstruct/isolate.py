@@ -29,10 +29,12 @@ class ObjectRegion:
     colors: np.ndarray  # (N, 3) uint8
 
 
-def _frame_points(capture: Capture, i: int, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+def _frame_points(
+    capture: Capture, i: int, X_WC: np.ndarray, max_depth: float
+) -> tuple[np.ndarray, np.ndarray]:
     frame = capture.frame(i)
     valid = (frame.depth > 0) & (frame.depth < max_depth)
-    return transform_points(frame.X_WC, backproject(frame.K, frame.depth, valid)), frame.rgb[valid]
+    return transform_points(X_WC, backproject(frame.K, frame.depth, valid)), frame.rgb[valid]
 
 
 def orbit_centre(X_WC: np.ndarray) -> np.ndarray:
@@ -77,20 +79,25 @@ def isolate_object(
     cluster_eps: float = 0.012,
     merge_distance: float = 0.03,
     prompt: dict | None = None,
+    X_WC: np.ndarray | None = None,
+    use: np.ndarray | None = None,
 ) -> ObjectRegion:
     """Table plane and the object above it: the prompted cluster, or the largest near the orbit centre.
 
     Each sampled frame removes its own view of the table plane, so odometry drift between
-    frames cannot blur the table into a slab that swallows the object's base.
+    frames cannot blur the table into a slab that swallows the object's base. X_WC overrides the
+    capture's camera poses (with refined or estimated ones); `use` (N,) bool limits the frames.
     """
-    picks = np.unique(np.linspace(0, len(capture) - 1, sample_frames).round().astype(int))
+    X_WC = capture.X_WC if X_WC is None else X_WC
+    usable = np.arange(len(capture)) if use is None else np.nonzero(use)[0]
+    picks = usable[np.unique(np.linspace(0, len(usable) - 1, sample_frames).round().astype(int))]
     all_points, above_points, above_colors = [], [], []
     for i in picks:
-        points, colors = _frame_points(capture, int(i), max_depth)
+        points, colors = _frame_points(capture, int(i), X_WC[int(i)], max_depth)
         if len(points) < 500:
             continue
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        plane = _plane_towards(cloud, plane_threshold, capture.X_WC[int(i)][:3, 3])
+        plane = _plane_towards(cloud, plane_threshold, X_WC[int(i)][:3, 3])
         height = points @ plane[:3] + plane[3]
         above = (height > min_height) & (height < 0.6)
         all_points.append(points[::4])
@@ -99,9 +106,9 @@ def isolate_object(
     if not all_points:
         raise InputError(capture.root, "too few depth points to find the table and the object")
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(all_points)))
-    centre = orbit_centre(capture.X_WC)
-    plane = _plane_towards(cloud, plane_threshold * 2, capture.X_WC[0][:3, 3])
-    X_WTab = table_frame(plane, centre, capture.X_WC[:, :3, 3])
+    centre = orbit_centre(X_WC[usable])
+    plane = _plane_towards(cloud, plane_threshold * 2, X_WC[usable[0]][:3, 3])
+    X_WTab = table_frame(plane, centre, X_WC[usable, :3, 3])
     candidates_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(above_points)))
     candidates_cloud.colors = o3d.utility.Vector3dVector(np.concatenate(above_colors) / 255.0)
     candidates_cloud = candidates_cloud.voxel_down_sample(0.003)
@@ -113,7 +120,7 @@ def isolate_object(
         raise InputError(capture.root, "found no object above the table plane")
     sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(candidates))
     labels = np.asarray(sub.cluster_dbscan(cluster_eps, min_points=10))
-    chosen = _choose_cluster(candidates, labels, capture, X_WTab, prompt)
+    chosen = _choose_cluster(candidates, labels, capture, X_WC[0], X_WTab, prompt)
     member = _grow_cluster(candidates, labels, chosen, merge_distance)
     object_points = candidates[member]
     object_colors = colors[member]
@@ -150,14 +157,19 @@ def _grow_cluster(points: np.ndarray, labels: np.ndarray, chosen: int, merge_dis
 
 
 def _choose_cluster(
-    points: np.ndarray, labels: np.ndarray, capture: Capture, X_WTab: np.ndarray, prompt: dict | None
+    points: np.ndarray,
+    labels: np.ndarray,
+    capture: Capture,
+    X_WC0: np.ndarray,
+    X_WTab: np.ndarray,
+    prompt: dict | None,
 ) -> int:
     ids = [i for i in np.unique(labels) if i >= 0]
     if not ids:
         raise InputError(capture.root, "found no compact object above the table")
     if prompt:
         frame = capture.frame(0)
-        uv, z = project(frame.K, transform_points(invert(frame.X_WC) @ X_WTab, points))
+        uv, z = project(frame.K, transform_points(invert(X_WC0) @ X_WTab, points))
         if "box" in prompt:
             x0, y0, x1, y1 = _scale_prompt(prompt["box"], capture)
             inside = (uv[:, 0] >= x0) & (uv[:, 0] <= x1) & (uv[:, 1] >= y0) & (uv[:, 1] <= y1) & (z > 0)
@@ -196,22 +208,6 @@ def footprint_raster(region: ObjectRegion, margin: float, cell: float = 0.001):
     return mask.astype(bool), low, cell
 
 
-def _local_table_height(p_Tab: np.ndarray, near: np.ndarray) -> np.ndarray:
-    """Heights above this frame's own view of the table (a plane fitted to the ring around the
-    object), so that odometry drift between frames does not move the cut between table and object."""
-    table = near & (np.abs(p_Tab[:, 2]) < 0.03)
-    if table.sum() < 50:
-        return p_Tab[:, 2]
-    A = np.c_[p_Tab[table, :2], np.ones(table.sum())]
-    z = p_Tab[table, 2]
-    keep = np.ones(len(z), bool)
-    for _ in range(3):  # refit without the points far off the plane (the object's base, noise)
-        coef = np.linalg.lstsq(A[keep], z[keep], rcond=None)[0]
-        residual = z - A @ coef
-        keep = np.abs(residual) < max(3 * np.std(residual[keep]), 0.002)
-    return p_Tab[:, 2] - np.c_[p_Tab[:, :2], np.ones(len(p_Tab))] @ coef
-
-
 def region_mask(
     region: ObjectRegion,
     depth: np.ndarray,
@@ -220,25 +216,20 @@ def region_mask(
     margin: float = 0.01,
     min_height: float = 0.004,
     raster=None,
-    ring=None,
 ) -> np.ndarray:
-    """Pixels whose depth point lies inside the object's prism (above the table, within the footprint).
-
-    `ring`, a wider footprint raster, selects the table around the object to measure heights from.
-    """
+    """Pixels whose depth point lies inside the object's prism (above the table, within the footprint)."""
     raster = raster or footprint_raster(region, margin)
     valid = depth > 0
     v, u = np.nonzero(valid)
     p_Tab = transform_points(invert(region.X_WTab) @ X_WC, backproject(K, depth, valid))
-    inside = _in_raster(p_Tab, raster)
-    height = p_Tab[:, 2] if ring is None else _local_table_height(p_Tab, _in_raster(p_Tab, ring) & ~inside)
-    inside &= (height > min_height) & (height < region.height + margin)
+    inside = in_raster(p_Tab, raster) & (p_Tab[:, 2] > min_height) & (p_Tab[:, 2] < region.height + margin)
     mask = np.zeros(depth.shape, bool)
     mask[v[inside], u[inside]] = True
     return mask
 
 
-def _in_raster(p_Tab: np.ndarray, raster) -> np.ndarray:
+def in_raster(p_Tab: np.ndarray, raster) -> np.ndarray:
+    """Which table-frame points (N, 2+) fall on the raster's footprint."""
     grid, low, cell = raster
     ij = np.round((p_Tab[:, :2] - low) / cell).astype(int)
     within = (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[0])
