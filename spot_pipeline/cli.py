@@ -199,7 +199,7 @@ def synth(
     console.print(f"wrote {len(summary['captures'])} captures to {out}; run: spot-pipeline run {out}")
 
 
-BENCHMARKS = ("cache", "synth", "ingest", "reconstruct")
+BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment")
 
 
 @app.command()
@@ -222,10 +222,14 @@ def bench(
         from spot_pipeline.bench.ingest import bench_ingest
 
         result = bench_ingest()
-    else:
+    elif name == "reconstruct":
         from spot_pipeline.bench.reconstruct import bench_reconstruct
 
         result = bench_reconstruct()
+    else:
+        from spot_pipeline.bench.segment import bench_segment
+
+        result = bench_segment()
     text = json.dumps(result, indent=2)
     if out is not None:
         out.write_text(text + "\n")

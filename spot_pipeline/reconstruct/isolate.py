@@ -63,7 +63,8 @@ def table_frame(plane: np.ndarray, origin_W: np.ndarray, cameras_W: np.ndarray) 
     return make_pose(np.stack([x, np.cross(n, x), n], axis=1), origin)
 
 
-def _plane_towards(cloud: o3d.geometry.PointCloud, threshold: float, viewpoint: np.ndarray) -> np.ndarray:
+def plane_towards(cloud: o3d.geometry.PointCloud, threshold: float, viewpoint: np.ndarray) -> np.ndarray:
+    """The dominant plane (a, b, c, d) by RANSAC, unit normal, oriented so the viewpoint is above it."""
     o3d.utility.random.seed(0)
     plane, _ = cloud.segment_plane(threshold, ransac_n=3, num_iterations=1000)
     plane = np.asarray(plane) / np.linalg.norm(plane[:3])
@@ -97,7 +98,7 @@ def isolate_object(
         if len(points) < 500:
             continue
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        plane = _plane_towards(cloud, plane_threshold, X_WC[int(i)][:3, 3])
+        plane = plane_towards(cloud, plane_threshold, X_WC[int(i)][:3, 3])
         height = points @ plane[:3] + plane[3]
         above = (height > min_height) & (height < 0.6)
         all_points.append(points[::4])
@@ -107,7 +108,7 @@ def isolate_object(
         raise InputError(capture.root, "too few depth points to find the table and the object")
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(all_points)))
     centre = orbit_centre(X_WC[usable])
-    plane = _plane_towards(cloud, plane_threshold * 2, X_WC[usable[0]][:3, 3])
+    plane = plane_towards(cloud, plane_threshold * 2, X_WC[usable[0]][:3, 3])
     X_WTab = table_frame(plane, centre, X_WC[usable, :3, 3])
     candidates_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(above_points)))
     candidates_cloud.colors = o3d.utility.Vector3dVector(np.concatenate(above_colors) / 255.0)
@@ -171,10 +172,10 @@ def _choose_cluster(
         frame = capture.frame(0)
         uv, z = project(frame.K, transform_points(invert(X_WC0) @ X_WTab, points))
         if "box" in prompt:
-            x0, y0, x1, y1 = _scale_prompt(prompt["box"], capture)
+            x0, y0, x1, y1 = scale_prompt(prompt["box"], capture)
             inside = (uv[:, 0] >= x0) & (uv[:, 0] <= x1) & (uv[:, 1] >= y0) & (uv[:, 1] <= y1) & (z > 0)
         else:
-            u, v = _scale_prompt(prompt["point"], capture)
+            u, v = scale_prompt(prompt["point"], capture)
             inside = (np.hypot(uv[:, 0] - u, uv[:, 1] - v) < 6) & (z > 0)
         votes = {i: int(np.sum(inside & (labels == i))) for i in ids}
         best = max(votes, key=votes.get)
@@ -189,7 +190,7 @@ def _choose_cluster(
     return max(scores, key=scores.get)
 
 
-def _scale_prompt(values: list[float], capture: Capture) -> list[float]:
+def scale_prompt(values: list[float], capture: Capture) -> list[float]:
     """Prompts are in frame-0 RGB pixels; the capture is at its working resolution."""
     rgb_w = capture.meta["rgb_size"][0]
     s = capture.size[0] / rgb_w

@@ -157,6 +157,8 @@ def refine_poses_graph(
             moved = source @ T[:3, :3].T + T[:3, 3]
             fitness = np.mean(trees[j].query(moved, distance_upper_bound=max_distance / 3)[0] < np.inf)
             if fitness < 0.3:
+                if b == a + 1:  # keep the chain whole: trust the odometry between neighbours
+                    graph.edges.append(reg.PoseGraphEdge(a, b, np.eye(4), 1e3 * np.eye(6), uncertain=False))
                 continue
             information = reg.get_information_matrix_from_point_clouds(
                 clouds[i], clouds[j], max_distance / 3, T

@@ -1,0 +1,1 @@
+"""Detecting and masking the task objects in a frame."""
