@@ -55,7 +55,11 @@ def detect_prompted(
         raise InputError(where, f"the prompt {prompt} covers nothing standing on the table")
     if template is not None:  # the mesh decides among what the prompt covers (a hand, a neighbour)
         match = min((register(c, template) for c in candidates), key=lambda m: m.cost)
-        return _registered(scene, template, match, "prompt")
+        detection = _registered(scene, template, match, "prompt")
+        if "box" in prompt:  # the user's box bounds the object: nothing of it lies far outside
+            detection.mask &= _grown_box(prompt["box"], depth.shape, 3)
+            detection.box = _box(detection.mask) if detection.mask.any() else detection.box
+        return detection
     cluster = candidates[0]
     mask = grabcut(rgb, cluster.pixels, _prompt_box(prompt, cluster))
     return Detection(mask, _box(mask), 1.0, "prompt")
@@ -92,6 +96,13 @@ def _prompted_clusters(clusters: list[Cluster], prompt: dict, shape: tuple[int, 
         scored = [(-float(np.min(np.hypot(c.uv[:, 0] - u, c.uv[:, 1] - v))), c) for c in clusters]
         scored = [(s, c) for s, c in scored if s > -8]
     return [c for _, c in sorted(scored, key=lambda sc: -sc[0])]
+
+
+def _grown_box(box: list[float], shape: tuple[int, int], pad: int) -> np.ndarray:
+    inside = np.zeros(shape, bool)
+    x0, y0, x1, y1 = (round(v) for v in box)
+    inside[max(y0 - pad, 0) : y1 + pad + 1, max(x0 - pad, 0) : x1 + pad + 1] = True
+    return inside
 
 
 def _prompt_box(prompt: dict, cluster: Cluster) -> tuple[int, int, int, int]:

@@ -13,13 +13,16 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
-from spot_pipeline.geometry import make_pose
+from spot_pipeline.camera import project
+from spot_pipeline.geometry import make_pose, transform_points
 from spot_pipeline.segment.scene import Cluster
 
 HIST_BINS = (12, 4)
+MIN_COVERAGE = 0.3  # of the posed mesh's visible surface that measured points must cover
 
 
 @dataclass
@@ -35,6 +38,7 @@ class ObjectTemplate:
     height: float
     radius: float  # of its footprint around the centre of its bounds
     hue_sat: np.ndarray  # (12, 4) normalised histogram
+    scene: o3d.t.geometry.RaycastingScene  # of the samples' frame (base on z = 0)
 
     @classmethod
     def from_mesh(cls, name: str, mesh: trimesh.Trimesh, samples: int = 4000) -> ObjectTemplate:
@@ -56,6 +60,7 @@ class ObjectTemplate:
             float(mesh.extents[2]),
             float(np.linalg.norm(points[:, :2] - centre, axis=1).max()),
             hue_sat_histogram(hsv[:, :2]),
+            _raycasting_scene(mesh, base_z),
         )
 
 
@@ -67,6 +72,13 @@ class Match:
     inliers: np.ndarray  # (M,) bool over the cluster's points
     fit: float  # fraction of the cluster's points on the mesh
     cost: float
+
+
+def _raycasting_scene(mesh: trimesh.Trimesh, base_z: float) -> o3d.t.geometry.RaycastingScene:
+    scene = o3d.t.geometry.RaycastingScene()
+    vertices = np.asarray(mesh.vertices, np.float32) - np.float32([0.0, 0.0, base_z])
+    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    return scene
 
 
 def hue_sat_histogram(hue_sat: np.ndarray) -> np.ndarray:
@@ -82,9 +94,17 @@ def register(cluster: Cluster, template: ObjectTemplate, yaws: int = 12) -> Matc
     points = cluster.points_Tab
     pick = rng.choice(len(points), min(len(points), 1500), replace=False)
     sub = points[pick]
-    centre_xy = np.median(sub[:, :2], axis=0)
+    # The camera sees the near side: the object's centre is up to a radius further away.
+    seen_xy = np.median(sub[:, :2], axis=0)
+    away = seen_xy - cluster.eye_Tab[:2]
+    away /= max(np.linalg.norm(away), 1e-9)
+    starts = [
+        (yaw, seen_xy + shift * template.radius * away)
+        for shift in (0.0, 0.5)
+        for yaw in np.linspace(0, 2 * np.pi, yaws, endpoint=False)
+    ]
     best = None
-    for yaw in np.linspace(0, 2 * np.pi, yaws, endpoint=False):
+    for yaw, centre_xy in starts:
         X = make_pose(_rot_z(yaw), [*centre_xy, 0.0])
         X[:3, 3] -= X[:3, :3] @ np.r_[template.samples[:, :2].mean(axis=0), 0.0]
         X, fit = _icp_on_table(sub, template, X, inlier_distance, max(0.03, 0.3 * template.radius))
@@ -94,13 +114,49 @@ def register(cluster: Cluster, template: ObjectTemplate, yaws: int = 12) -> Matc
     points_O = (points - X_TabO_base[:3, 3]) @ X_TabO_base[:3, :3]
     distance, _ = template.tree.query(points_O)
     inliers = distance < inlier_distance
-    fit = float(inliers.mean())
+    # Points in front of the posed mesh (a hand holding it) hide it; they are not a misfit.
+    eye_O = (cluster.eye_Tab - X_TabO_base[:3, 3]) @ X_TabO_base[:3, :3]
+    hiding = ~inliers & _in_front(template, eye_O, points_O, inlier_distance)
+    fit = float(inliers.sum() / max(len(points) - hiding.sum(), 1))
+    X_CO = cluster.X_CTab @ X_TabO_base
+    coverage = _coverage(template, eye_O, points_O, 2 * inlier_distance, (cluster.K, X_CO, cluster.size))
     height = float(np.percentile(points[inliers, 2], 98)) if inliers.sum() > 10 else 0.0
     size_error = min(abs(height - template.height) / template.height, 1.0)
     colour = 1.0 - float(np.minimum(hue_sat_histogram(cluster.hue_sat[inliers]), template.hue_sat).sum())
+    # Excusing hidden points must not let a mesh hide inside another object: most of what it
+    # should show has to be there.
+    hidden = 1.0 if coverage < MIN_COVERAGE else 0.0
+    cost = (1.0 - fit) + size_error + 0.5 * colour + hidden
     # The mesh frame sits base_z below its base: put that base on the table.
     X_TabO = X_TabO_base @ make_pose(t=[0.0, 0.0, -template.base_z])
-    return Match(X_TabO, inliers, fit, (1.0 - fit) + size_error + 0.5 * colour)
+    return Match(X_TabO, inliers, fit, cost)
+
+
+def _in_front(template: ObjectTemplate, eye: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
+    """Which points (base frame) lie between the eye and the mesh's surface along their ray."""
+    offset = points - eye
+    length = np.linalg.norm(offset, axis=1)
+    rays = np.c_[np.broadcast_to(eye, points.shape), offset / length[:, None]].astype(np.float32)
+    t_hit = template.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return t_hit > length + margin
+
+
+def _coverage(template: ObjectTemplate, eye: np.ndarray, points: np.ndarray, reach: float, camera) -> float:
+    """The share of the mesh surface the camera should see (in its image, facing it, not behind
+    another part of the mesh) that has a measured point on it."""
+    towards = eye - template.samples
+    facing = np.einsum("ij,ij->i", template.normals, towards) > 0
+    length = np.linalg.norm(towards, axis=1)
+    rays = np.c_[np.broadcast_to(eye, template.samples.shape), -towards / length[:, None]].astype(np.float32)
+    t_hit = template.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    K, X_CO, (w, h) = camera
+    uv, z = project(K, transform_points(X_CO, template.samples))
+    in_image = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    visible = facing & in_image & (t_hit > length - 0.002)
+    if not visible.any():
+        return 0.0
+    distance, _ = cKDTree(points).query(template.samples[visible], distance_upper_bound=reach)
+    return float(np.isfinite(distance).mean())
 
 
 def _rot_z(angle: float) -> np.ndarray:

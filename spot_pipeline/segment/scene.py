@@ -25,6 +25,14 @@ class Cluster:
     pixels: np.ndarray  # (H, W) bool
     hue_sat: np.ndarray  # (M, 2) uint8 HSV hue and saturation of the pixels
     distance: float  # median depth of its pixels, metres
+    X_CTab: np.ndarray  # the table frame in the camera that saw it
+    K: np.ndarray
+    size: tuple[int, int]  # (W, H) of the frame
+
+    @property
+    def eye_Tab(self) -> np.ndarray:
+        """The camera centre in the table frame."""
+        return invert(self.X_CTab)[:3, 3]
 
     @property
     def tolerance(self) -> float:
@@ -92,5 +100,6 @@ def table_scene(
             uv = np.c_[uu[member], vv[member]]
             hue_sat = hsv[vv[member], uu[member], :2]
             distance = float(np.median(depth[vv[member], uu[member]]))
-            clusters.append(Cluster(int(label), p[member], uv, pixels, hue_sat, distance))
+            size = (depth.shape[1], depth.shape[0])
+            clusters.append(Cluster(int(label), p[member], uv, pixels, hue_sat, distance, X_CTab, K, size))
     return TableScene(X_CTab, clusters, depth, rgb, K)
