@@ -198,14 +198,20 @@ def _icp_on_table(
 def assign(
     clusters: list[Cluster], templates: dict[str, ObjectTemplate], max_cost: float = 1.2, margin: float = 0.15
 ) -> tuple[dict[str, tuple[int, Match]], str | None]:
-    """The cluster (index, match) for each template, all distinct, and why it is unsure (None if sure)."""
+    """The candidate (index, match) for each template, none sharing a cluster, and why it is
+    unsure (None if sure). Candidates are the clusters and the unions of touching pairs (depth
+    edges and a holding hand split one object into pieces)."""
     names = list(templates)
     if len(clusters) < len(names):
         return {}, f"found {len(clusters)} object(s) on the table, expected {len(names)}"
-    matches = {(c, n): register(clusters[c], templates[n]) for c in range(len(clusters)) for n in names}
+    candidates = _candidates(clusters)
+    matches = {
+        (c, n): register(candidates[c][1], templates[n]) for c in range(len(candidates)) for n in names
+    }
     options = sorted(
         (sum(matches[(c, n)].cost for c, n in zip(combo, names, strict=True)), combo)
-        for combo in itertools.permutations(range(len(clusters)), len(names))
+        for combo in itertools.permutations(range(len(candidates)), len(names))
+        if _disjoint([candidates[c][0] for c in combo])
     )
     total, combo = options[0]
     chosen = {n: (c, matches[(c, n)]) for c, n in zip(combo, names, strict=True)}
@@ -222,6 +228,20 @@ def assign(
     if rivals and rivals[0] - total < margin:
         return chosen, f"two readings of the scene fit almost equally (costs {total:.2f} and {rivals[0]:.2f})"
     return chosen, None
+
+
+def _candidates(clusters: list[Cluster], touching: float = 0.03) -> list[tuple[frozenset, Cluster]]:
+    out = [(frozenset([i]), c) for i, c in enumerate(clusters)]
+    trees = [cKDTree(c.points_Tab) for c in clusters]
+    for i, j in itertools.combinations(range(len(clusters)), 2):
+        gap, _ = trees[i].query(clusters[j].points_Tab, distance_upper_bound=touching)
+        if np.isfinite(gap).any():
+            out.append((frozenset([i, j]), clusters[i].joined(clusters[j])))
+    return out
+
+
+def _disjoint(members: list[frozenset]) -> bool:
+    return sum(len(m) for m in members) == len(frozenset().union(*members))
 
 
 def _apart(a: Match, b: Match, distance: float = 0.02) -> bool:

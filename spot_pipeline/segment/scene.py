@@ -29,6 +29,21 @@ class Cluster:
     K: np.ndarray
     size: tuple[int, int]  # (W, H) of the frame
 
+    def joined(self, other: Cluster) -> Cluster:
+        """The two clusters as one."""
+        n, m = len(self.points_Tab), len(other.points_Tab)
+        return Cluster(
+            self.label,
+            np.concatenate([self.points_Tab, other.points_Tab]),
+            np.concatenate([self.uv, other.uv]),
+            self.pixels | other.pixels,
+            np.concatenate([self.hue_sat, other.hue_sat]),
+            (self.distance * n + other.distance * m) / (n + m),
+            self.X_CTab,
+            self.K,
+            self.size,
+        )
+
     @property
     def eye_Tab(self) -> np.ndarray:
         """The camera centre in the table frame."""
