@@ -17,6 +17,7 @@ from spot_pipeline.reconstruct.isolate import scale_prompt
 from spot_pipeline.segment.detect import Detection, detect_auto, detect_prompted
 from spot_pipeline.segment.match import ObjectTemplate
 from spot_pipeline.segment.plugins import load_detector
+from spot_pipeline.segment.scene import mask_box
 
 NAME = "segment"
 VERSION = "1"
@@ -106,9 +107,7 @@ def _detect(detector: str, frame, templates: dict, prompts: dict, where) -> dict
             raise InputError(where, f"detector {detector} found no {template.name}")
         if "mask" in result:
             mask = np.asarray(result["mask"], bool)
-            v, u = np.nonzero(mask)
-            box = (int(u.min()), int(v.min()), int(u.max()), int(v.max()))
-            found[role] = Detection(mask, box, float(result.get("confidence", 1.0)), detector)
+            found[role] = Detection(mask, mask_box(mask), float(result.get("confidence", 1.0)), detector)
         else:
             found[role] = detect_prompted(
                 frame.rgb, frame.depth, frame.K, {"box": result["box"]}, template, where

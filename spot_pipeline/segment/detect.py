@@ -11,7 +11,7 @@ from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import invert, transform_points
 from spot_pipeline.render import MeshRenderer
 from spot_pipeline.segment.match import Match, ObjectTemplate, assign, register
-from spot_pipeline.segment.scene import Cluster, TableScene, table_scene
+from spot_pipeline.segment.scene import Cluster, TableScene, mask_box, table_scene
 
 
 @dataclass
@@ -58,11 +58,11 @@ def detect_prompted(
         detection = _registered(scene, template, match, "prompt")
         if "box" in prompt:  # the user's box bounds the object: nothing of it lies far outside
             detection.mask &= _grown_box(prompt["box"], depth.shape, 3)
-            detection.box = _box(detection.mask) if detection.mask.any() else detection.box
+            detection.box = mask_box(detection.mask) if detection.mask.any() else detection.box
         return detection
     cluster = candidates[0]
     mask = grabcut(rgb, cluster.pixels, _prompt_box(prompt, cluster))
-    return Detection(mask, _box(mask), 1.0, "prompt")
+    return Detection(mask, mask_box(mask), 1.0, "prompt")
 
 
 def _registered(scene: TableScene, template: ObjectTemplate, match: Match, method: str) -> Detection:
@@ -80,7 +80,7 @@ def _registered(scene: TableScene, template: ObjectTemplate, match: Match, metho
         mask[cluster.uv[on_mesh, 1], cluster.uv[on_mesh, 0]] = True
     if not mask.any():
         raise InputError(None, f"the {template.name} registered where nothing of it is visible")
-    return Detection(mask, _box(mask), float(np.clip(1.0 - match.cost, 0.0, 1.0)), method, X_CO)
+    return Detection(mask, mask_box(mask), float(np.clip(1.0 - match.cost, 0.0, 1.0)), method, X_CO)
 
 
 def _prompted_clusters(clusters: list[Cluster], prompt: dict, shape: tuple[int, int]) -> list[Cluster]:
@@ -135,11 +135,6 @@ def grabcut(
         cv2.GC_INIT_WITH_MASK,
     )
     return (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
-
-
-def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
-    v, u = np.nonzero(mask)
-    return int(u.min()), int(v.min()), int(u.max()), int(v.max())
 
 
 def redetect(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, template: ObjectTemplate) -> Detection | None:

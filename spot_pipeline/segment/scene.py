@@ -15,6 +15,12 @@ from spot_pipeline.geometry import invert, transform_points
 from spot_pipeline.reconstruct.isolate import plane_towards, table_frame
 
 
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """x0, y0, x1, y1 (inclusive) of a non-empty boolean mask's pixels."""
+    v, u = np.nonzero(mask)
+    return int(u.min()), int(v.min()), int(u.max()), int(v.max())
+
+
 @dataclass
 class Cluster:
     """Points standing on the table that belong together, and the pixels they came from."""
@@ -58,8 +64,7 @@ class Cluster:
     @property
     def box(self) -> tuple[int, int, int, int]:
         """x0, y0, x1, y1 (inclusive) of its pixels."""
-        v, u = np.nonzero(self.pixels)
-        return int(u.min()), int(v.min()), int(u.max()), int(v.max())
+        return mask_box(self.pixels)
 
 
 @dataclass
