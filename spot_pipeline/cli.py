@@ -199,7 +199,7 @@ def synth(
     console.print(f"wrote {len(summary['captures'])} captures to {out}; run: spot-pipeline run {out}")
 
 
-BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment")
+BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track")
 
 
 @app.command()
@@ -226,10 +226,15 @@ def bench(
         from spot_pipeline.bench.reconstruct import bench_reconstruct
 
         result = bench_reconstruct()
-    else:
+    elif name == "segment":
         from spot_pipeline.bench.segment import bench_segment
 
         result = bench_segment()
+    else:
+        from spot_pipeline.bench.track import bench_track, table
+
+        result = bench_track()
+        Console(stderr=True).print(table(result))
     text = json.dumps(result, indent=2)
     if out is not None:
         out.write_text(text + "\n")

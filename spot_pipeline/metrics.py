@@ -1,4 +1,4 @@
-"""Accuracy metrics against ground truth: Chamfer distance between surfaces, mask IoU."""
+"""Accuracy metrics against ground truth: Chamfer distance, mask IoU, ADD, ADD-S and their AUC."""
 
 from __future__ import annotations
 
@@ -30,3 +30,31 @@ def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
     X = np.eye(4)
     X[:3, :3], X[:3, 3] = R, cb - R @ ca
     return X, float(np.linalg.norm(a @ R.T + X[:3, 3] - b, axis=1).mean())
+
+
+def add(X_est: np.ndarray, X_true: np.ndarray, points_O: np.ndarray) -> np.ndarray:
+    """ADD (m): mean distance between model points (M, 3) under estimated and true poses, per pose (N,)."""
+    X_est, X_true = np.asarray(X_est).reshape(-1, 4, 4), np.asarray(X_true).reshape(-1, 4, 4)
+    a = np.einsum("nij,mj->nmi", X_est[:, :3, :3], points_O) + X_est[:, None, :3, 3]
+    b = np.einsum("nij,mj->nmi", X_true[:, :3, :3], points_O) + X_true[:, None, :3, 3]
+    return np.linalg.norm(a - b, axis=-1).mean(axis=1)
+
+
+def add_s(X_est: np.ndarray, X_true: np.ndarray, points_O: np.ndarray) -> np.ndarray:
+    """ADD-S (m): mean distance from each truly placed model point to the closest estimated one, per pose."""
+    X_est, X_true = np.asarray(X_est).reshape(-1, 4, 4), np.asarray(X_true).reshape(-1, 4, 4)
+    out = np.empty(len(X_est))
+    for i, (E, T) in enumerate(zip(X_est, X_true, strict=True)):
+        estimated = points_O @ E[:3, :3].T + E[:3, 3]
+        out[i] = cKDTree(estimated).query(points_O @ T[:3, :3].T + T[:3, 3])[0].mean()
+    return out
+
+
+def auc(errors: np.ndarray, max_threshold: float = 0.1) -> float:
+    """Area under the accuracy–threshold curve from 0 to max_threshold, in percent (YCB-Video's AUC)."""
+    errors = np.sort(np.asarray(errors, np.float64))
+    if len(errors) == 0:
+        return 0.0
+    thresholds = np.linspace(0.0, max_threshold, 1001)
+    accuracy = np.searchsorted(errors, thresholds, side="right") / len(errors)
+    return float(np.trapezoid(accuracy, thresholds) / max_threshold * 100.0)

@@ -51,6 +51,12 @@ class SynthConfig:
     depth_noise: DepthNoise = field(default_factory=DepthNoise)
     drift_m: float = 0.004  # odometry drift reached by the end of a capture (ARKit: a few mm)
     drift_deg: float = 0.25
+    slip: tuple[float, float, float] | None = (
+        None  # (share of the held phase, degrees, metres): the source jumps in the hand
+    )
+    look_away: tuple[float, int] | None = (
+        None  # (share of the demo, frames): the phone turns away from the scene
+    )
     rrd: bool = False
 
 
@@ -109,6 +115,8 @@ def demo_motion(
         config.fps,
         static=config.static_camera,
     )
+    X_WS, info = _slip(config, motion, X_WS, X_WT, rng)
+    X_WC = _look_away(config, X_WC)
     return CaptureMotion(
         capture_id=f"demo_{index:03d}",
         kind="demo",
@@ -124,9 +132,42 @@ def demo_motion(
             "release_frame": motion.release_frame,
             "segments": motion.segments,
             "constraints": task.constraints(source, target),
-            "X_TS": motion.X_TS,
+            "X_TS": invert(X_WT) @ X_WS,
+            **info,
         },
     )
+
+
+def _slip(config: SynthConfig, motion, X_WS: np.ndarray, X_WT: np.ndarray, rng: np.random.Generator):
+    """The source jumps in the hand (rotation about a horizontal axis and a shift) and stays jumped."""
+    if config.slip is None:
+        return X_WS, {}
+    share, degrees, metres = config.slip
+    frame = int(motion.grasp_frame + share * (motion.release_frame - motion.grasp_frame))
+    axis = np.array([*rng.normal(size=2), 0.0])
+    direction = rng.normal(size=3)
+    offset = make_pose(
+        Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(degrees)).as_matrix(),
+        direction / np.linalg.norm(direction) * metres,
+    )
+    out = X_WS.copy()
+    out[frame:] = X_WS[frame:] @ offset
+    return out, {"slip_frame": frame}
+
+
+def _look_away(config: SynthConfig, X_WC: np.ndarray) -> np.ndarray:
+    """The phone turns 80° away and back (3 frames each way), so the scene leaves the view for a while."""
+    if config.look_away is None:
+        return X_WC
+    share, frames = config.look_away
+    start = int(share * len(X_WC))
+    profile = np.r_[np.linspace(0, 1, 4)[1:], np.ones(frames), np.linspace(1, 0, 4)[:-1]]
+    out = X_WC.copy()
+    for k, s in enumerate(profile):
+        i = start + k
+        if i < len(out):
+            out[i, :3, :3] = X_WC[i, :3, :3] @ Rotation.from_rotvec([0, np.radians(80) * s, 0]).as_matrix()
+    return out
 
 
 def scan_motion(config: SynthConfig, model: ObjectModel, rng: np.random.Generator) -> CaptureMotion:

@@ -1,0 +1,147 @@
+"""What the tracker knows about an object and a frame: the mesh's renderer and size, the observed points."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import trimesh
+
+from spot_pipeline.render import MeshRenderer, crop_intrinsics, pixel_rays
+
+
+@dataclass
+class Observation:
+    """One RGB-D frame at the working resolution, with its depth lifted to camera-frame points."""
+
+    depth: np.ndarray  # (H, W) float32 metres, 0 = invalid
+    K: np.ndarray  # (3, 3)
+    rgb: np.ndarray | None = None  # (H, W, 3) uint8
+    mask: np.ndarray | None = None  # (H, W) bool: the object's 2-D mask, when one is known
+
+    def __post_init__(self) -> None:
+        h, w = self.depth.shape
+        self.size = (w, h)
+        self.points_C = (pixel_rays(self.K, self.size) * self.depth[..., None]).astype(
+            np.float32
+        )  # (H, W, 3)
+        self.valid = self.depth > 0
+
+
+class TrackedObject:
+    """A mesh ready for render-and-compare: its renderer, centre, radius and surface samples."""
+
+    def __init__(self, name: str, mesh: trimesh.Trimesh, samples: int = 2000) -> None:
+        self.name = name
+        self.mesh = mesh
+        self.renderer = MeshRenderer(mesh)
+        lo, hi = mesh.bounds
+        self.centre_O = (lo + hi) / 2
+        self.radius = float(np.linalg.norm(hi - lo) / 2)
+        self.corners_O = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
+        points, faces = trimesh.sample.sample_surface_even(mesh, samples, seed=0)
+        self.samples_O = np.asarray(points)  # (S, 3) for ADD, ICP and the baselines
+        self.sample_normals_O = np.asarray(mesh.face_normals[faces])
+
+    @property
+    def diameter(self) -> float:
+        """Largest distance between two surface samples (the ADD-S success scale)."""
+        hull = trimesh.convex.convex_hull(self.samples_O).vertices
+        return float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
+
+    def box(
+        self, K: np.ndarray, X_CO: np.ndarray, pad: float = 0.1
+    ) -> tuple[float, float, float, float] | None:
+        """Image region (x0, y0, x1, y1) that the posed object can cover, padded; None behind the camera."""
+        corners_C = self.corners_O @ X_CO[:3, :3].T + X_CO[:3, 3]
+        if np.any(corners_C[:, 2] <= 0.02):
+            return None
+        uv = corners_C[:, :2] / corners_C[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+        (x0, y0), (x1, y1) = uv.min(axis=0), uv.max(axis=0)
+        px, py = pad * (x1 - x0) + 1, pad * (y1 - y0) + 1
+        return x0 - px, y0 - py, x1 + px, y1 + py
+
+    def in_view(self, K: np.ndarray, X_CO: np.ndarray, size: tuple[int, int]) -> bool:
+        """Whether the object's centre, posed at X_CO, is in front of the camera and inside the image."""
+        centre = X_CO[:3, :3] @ self.centre_O + X_CO[:3, 3]
+        if centre[2] <= 0.05:
+            return False
+        u, v = centre[:2] / centre[2] * np.diag(K)[:2] + K[:2, 2]
+        return 0 <= u < size[0] and 0 <= v < size[1]
+
+    def render_crop(
+        self, K: np.ndarray, X_CO: np.ndarray, cells: int, normals: bool = False, colours: bool = False
+    ):
+        """Render at X_CO in a square crop of cells × cells around the object; (rendering, K_crop)."""
+        box = self.box(K, X_CO)
+        if box is None:
+            return None, None
+        x0, y0, x1, y1 = box
+        side = max(x1 - x0, y1 - y0)
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        box = (cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2)
+        K_crop = crop_intrinsics(K, box, (cells, cells))
+        return self.renderer.render(K_crop, X_CO[None], (cells, cells), normals, colours), K_crop
+
+    def render_in_image(self, K: np.ndarray, X_CO: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        """Z-depth (H, W) of the posed object in the full image, rays cast only inside its box."""
+        w, h = size
+        depth = np.zeros((h, w), np.float32)
+        box = self.box(K, X_CO, pad=0.02)
+        if box is None:
+            return depth
+        x0, y0 = max(int(np.floor(box[0])), 0), max(int(np.floor(box[1])), 0)
+        x1, y1 = min(int(np.ceil(box[2])) + 1, w), min(int(np.ceil(box[3])) + 1, h)
+        if x1 <= x0 or y1 <= y0:
+            return depth
+        K_crop = np.array(K, np.float64)
+        K_crop[0, 2] -= x0
+        K_crop[1, 2] -= y0
+        depth[y0:y1, x0:x1] = self.renderer.render(K_crop, X_CO[None], (x1 - x0, y1 - y0)).depth[0]
+        return depth
+
+    def visible_points(self, K: np.ndarray, X_CO: np.ndarray, cells: int = 40) -> VisiblePoints:
+        """Surface points, normals and colours (mesh frame) seen by a camera at X_CO, from a coarse render;
+        points on the silhouette carry the outward direction of the outline in the image."""
+        rendering, K_crop = self.render_crop(K, X_CO, cells, normals=True, colours=True)
+        if rendering is None:
+            return VisiblePoints(
+                np.zeros((0, 3)), np.zeros((0, 3)), None, np.zeros(0, bool), np.zeros((0, 2))
+            )
+        mask = rendering.mask[0]
+        v, u = np.nonzero(mask)
+        z = rendering.depth[0][v, u].astype(np.float64)
+        x, y = (u - K_crop[0, 2]) / K_crop[0, 0] * z, (v - K_crop[1, 2]) / K_crop[1, 1] * z
+        points_O = (np.stack([x, y, z], -1) - X_CO[:3, 3]) @ X_CO[:3, :3]
+        colours = None if rendering.colour is None else rendering.colour[0][v, u]
+        filled = mask.astype(np.uint8)
+        edge = (filled - cv2.erode(filled, np.ones((3, 3), np.uint8), borderValue=0)).astype(bool)[v, u]
+        smooth = cv2.GaussianBlur(filled.astype(np.float32), (5, 5), 1.0)
+        outward = -np.stack([cv2.Sobel(smooth, cv2.CV_32F, 1, 0), cv2.Sobel(smooth, cv2.CV_32F, 0, 1)], -1)[
+            v, u
+        ]
+        length = np.linalg.norm(outward, axis=1, keepdims=True)
+        edge &= length[:, 0] > 1e-3
+        outward = np.where(length > 1e-3, outward / np.maximum(length, 1e-6), 0.0)
+        return VisiblePoints(points_O, rendering.normal_O[0][v, u].astype(np.float64), colours, edge, outward)
+
+
+@dataclass
+class VisiblePoints:
+    """What one view of the mesh shows: points (M, 3), normals (M, 3), colours (M, 3) in [0, 1] or None."""
+
+    points_O: np.ndarray
+    normals_O: np.ndarray
+    colours: np.ndarray | None
+    edge: np.ndarray  # (M,) bool: on the silhouette
+    outward: np.ndarray  # (M, 2) unit image direction out of the silhouette (0 inside)
+
+    def subset(self, keep: np.ndarray) -> VisiblePoints:
+        """The points at indices `keep`."""
+        colours = None if self.colours is None else self.colours[keep]
+        return VisiblePoints(
+            self.points_O[keep], self.normals_O[keep], colours, self.edge[keep], self.outward[keep]
+        )

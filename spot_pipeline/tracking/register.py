@@ -1,0 +1,157 @@
+"""Registration from a mask: icosphere × in-plane hypotheses, render-and-compare, refine the best few."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from spot_pipeline.render import crop_intrinsics
+from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.refine import RefineConfig, refine
+from spot_pipeline.tracking.score import Comparison, sample_crop, score_poses, square_box
+
+
+@dataclass
+class RegisterConfig:
+    """Hypothesis grid and how many of the best are refined."""
+
+    subdivisions: int = 1  # icosphere: 1 → 42 viewpoints, 2 → 162
+    in_plane: int = 12
+    cells: int = 40  # render resolution of the hypothesis scoring
+    refine_best: int = 6
+    distinct_m: float = 0.004  # two hypotheses whose renders differ by less than this are one
+    refine: RefineConfig = field(
+        default_factory=lambda: RefineConfig(renders=3, iterations=5, window_px=(6, 4, 3, 2, 2, 1))
+    )
+    final: RefineConfig = field(
+        default_factory=lambda: RefineConfig(renders=3, iterations=6, window_px=(2, 1), cells=48)
+    )
+
+
+@dataclass
+class Registration:
+    """The registered pose with its scores."""
+
+    X_CO: np.ndarray
+    score: float
+    depth_fit: float
+    silhouette: float
+    hypotheses: int
+
+
+def viewpoint_rotations(subdivisions: int, in_plane: int) -> np.ndarray:
+    """Rotations R_CO (N, 3, 3) looking at the object from every icosphere vertex, each at in-plane turns."""
+    views = trimesh.creation.icosphere(subdivisions).vertices  # directions object → camera
+    out = []
+    for v in views:
+        z = -v / np.linalg.norm(v)  # camera looks at the object
+        helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        x = np.cross(helper, z)
+        x /= np.linalg.norm(x)
+        R_OC = np.stack([x, np.cross(z, x), z], axis=1)
+        for angle in np.arange(in_plane) * 2 * np.pi / in_plane:
+            spin = Rotation.from_rotvec([0, 0, angle]).as_matrix()
+            out.append((R_OC @ spin).T)
+    return np.array(out)
+
+
+def _place(obj: TrackedObject, R_CO: np.ndarray, centre_C: np.ndarray) -> np.ndarray:
+    """Poses (N, 4, 4) with the object's box centre at centre_C."""
+    X = np.tile(np.eye(4), (len(R_CO), 1, 1))
+    X[:, :3, :3] = R_CO
+    X[:, :3, 3] = centre_C - R_CO @ obj.centre_O
+    return X
+
+
+def _recentre(obs: Observation, obj: TrackedObject, X: np.ndarray, box, cells: int) -> np.ndarray:
+    """Shift each pose so its render has the mask's centroid and median depth (translation fix-up)."""
+    K_crop = crop_intrinsics(obs.K, box, (cells, cells))
+    depth_o = sample_crop(obs.depth, box, cells)
+    mask_o = sample_crop(obs.mask, box, cells).astype(bool) & (depth_o > 0)
+    v, u = np.nonzero(mask_o)
+    target_uv, target_z = np.array([u.mean(), v.mean()]), float(np.median(depth_o[mask_o]))
+    depth_r = obj.renderer.render(K_crop, X, (cells, cells)).depth
+    out = X.copy()
+    for i, d in enumerate(depth_r):
+        vv, uu = np.nonzero(d > 0)
+        if len(uu) == 0:
+            continue
+        shift_uv = target_uv - np.array([uu.mean(), vv.mean()])
+        centre_C = X[i, :3, :3] @ obj.centre_O + X[i, :3, 3]
+        z = centre_C[2] + target_z - float(np.median(d[d > 0]))
+        uv = centre_C[:2] / centre_C[2] * np.diag(K_crop)[:2] + K_crop[:2, 2] + shift_uv
+        new_centre = np.array(
+            [(uv[0] - K_crop[0, 2]) / K_crop[0, 0] * z, (uv[1] - K_crop[1, 2]) / K_crop[1, 1] * z, z]
+        )
+        out[i, :3, 3] += new_centre - centre_C
+    return out
+
+
+def _distinct(
+    obj: TrackedObject, obs: Observation, X: np.ndarray, order: np.ndarray, box, count: int, tol: float
+):
+    """The first `count` poses in `order` whose renders differ from every pose already kept."""
+    K_crop = crop_intrinsics(obs.K, box, (24, 24))
+    candidates = order[: count * 8]
+    depth = obj.renderer.render(K_crop, X[candidates], (24, 24)).depth
+    kept: list[int] = []
+    for i, d in enumerate(depth):
+        same = False
+        for j in kept:
+            union = (d > 0) | (depth[j] > 0)
+            if np.mean(np.abs(d - depth[j])[union]) < tol:
+                same = True
+                break
+        if not same:
+            kept.append(i)
+        if len(kept) == count:
+            break
+    return candidates[kept]
+
+
+def _masked(obs: Observation) -> Observation:
+    """The observation restricted to the (slightly grown) mask, so refinement cannot slide off the object."""
+    grown = cv2.dilate(obs.mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    masked = Observation(np.where(grown, obs.depth, 0.0).astype(np.float32), obs.K, obs.rgb, obs.mask)
+    return masked
+
+
+def register(
+    obs: Observation,
+    obj: TrackedObject,
+    config: RegisterConfig | None = None,
+    extra: list[np.ndarray] | None = None,
+    rotations: np.ndarray | None = None,
+    centre_C: np.ndarray | None = None,
+) -> Registration | None:
+    """The object's pose in a frame whose `obs.mask` outlines it; None when the mask has no depth."""
+    config = config or RegisterConfig()
+    if obs.mask is None or not (obs.mask & obs.valid).any():
+        return None
+    v, u = np.nonzero(obs.mask)
+    mask_box = (u.min() - 0.5, v.min() - 0.5, u.max() + 0.5, v.max() + 0.5)
+    box = square_box(mask_box, 1.3)
+    if centre_C is None:
+        z = float(np.median(obs.depth[obs.mask & obs.valid]))
+        cu, cv = (mask_box[0] + mask_box[2]) / 2, (mask_box[1] + mask_box[3]) / 2
+        centre_C = np.array([(cu - obs.K[0, 2]) / obs.K[0, 0] * z, (cv - obs.K[1, 2]) / obs.K[1, 1] * z, z])
+    R = viewpoint_rotations(config.subdivisions, config.in_plane) if rotations is None else rotations
+    X = _place(obj, R, centre_C)
+    X = _recentre(obs, obj, X, box, config.cells)
+    if extra:
+        X = np.concatenate([X, np.asarray(extra).reshape(-1, 4, 4)])
+    scores = score_poses(obs, obj, X, box, config.cells)
+    best = _distinct(obj, obs, X, np.argsort(-scores.value), box, config.refine_best, config.distinct_m)
+    masked = _masked(obs)
+    refined = np.array([refine(masked, obj, X[i], config.refine).X_CO for i in best])
+    rescored = score_poses(obs, obj, refined, box, 64)
+    winner = int(np.argmax(rescored.value))
+    X_final = refine(masked, obj, refined[winner], config.final).X_CO
+    final: Comparison = score_poses(obs, obj, X_final[None], box, 64)
+    return Registration(
+        X_final, float(final.value[0]), float(final.depth_fit[0]), float(final.silhouette[0]), len(X)
+    )

@@ -1,0 +1,124 @@
+"""Render-and-compare scores: how well a posed mesh explains the observed depth, mask and colours."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from spot_pipeline.render import crop_intrinsics
+from spot_pipeline.tracking.model import Observation, TrackedObject
+
+OCCLUSION_M = 0.02  # observed this far in front of the model: something else is in front (a hand)
+INLIER_M = 0.012  # observed within this of the model: the model explains the pixel
+
+
+def chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """Colour with the brightness divided out (…, 3), so shading matters less than hue."""
+    rgb = np.asarray(rgb, np.float32)
+    return rgb / (rgb.sum(axis=-1, keepdims=True) + 1e-3)
+
+
+@dataclass
+class Comparison:
+    """Per-pose agreement between renders and one observation (each (B,))."""
+
+    depth_fit: np.ndarray  # share of the visible rendered pixels whose observed depth agrees
+    visible: np.ndarray  # share of the rendered pixels not hidden behind something nearer
+    silhouette: np.ndarray  # IoU of the rendered mask with the observed mask (1 without a mask)
+    colour: np.ndarray  # colour agreement on the rendered pixels (1 without colours)
+    pixels: np.ndarray  # rendered pixels
+
+    @property
+    def value(self) -> np.ndarray:
+        """One number to rank poses by (higher is better)."""
+        return self.depth_fit * np.sqrt(np.maximum(self.visible, 0.05)) + self.silhouette + 0.5 * self.colour
+
+
+def compare(
+    depth_r: np.ndarray,
+    depth_o: np.ndarray,
+    colour_r=None,
+    rgb_o=None,
+    mask_o=None,
+    inlier_m: float = INLIER_M,
+    occlusion_m: float = OCCLUSION_M,
+) -> Comparison:
+    """Compare renders (B, H, W) with an observation (H, W) sampled on the same pixels."""
+    rendered = depth_r > 0  # (B, H, W)
+    valid = depth_o > 0
+    diff = depth_o[None] - depth_r
+    measured = rendered & valid[None]
+    occluded = measured & (diff < -occlusion_m)
+    seen = measured & ~occluded
+    n_rendered = rendered.sum(axis=(1, 2))
+    n_seen = seen.sum(axis=(1, 2))
+    cost = np.where(seen, np.minimum(np.abs(diff) / inlier_m, 1.0) ** 2, 0.0).sum(axis=(1, 2))
+    depth_fit = np.where(n_seen > 0, 1.0 - cost / np.maximum(n_seen, 1), 0.0)
+    visible = n_seen / np.maximum(measured.sum(axis=(1, 2)), 1)
+    if mask_o is not None:
+        union = (rendered | mask_o[None]).sum(axis=(1, 2))
+        silhouette = (rendered & mask_o[None]).sum(axis=(1, 2)) / np.maximum(union, 1)
+    else:
+        silhouette = np.ones(len(depth_r))
+    if colour_r is not None and rgb_o is not None:
+        error = np.abs(chromaticity(colour_r) - chromaticity(rgb_o / 255.0)[None]).sum(axis=-1)
+        agree = np.where(seen, 1.0 - np.minimum(error / 0.15, 1.0), 0.0).sum(axis=(1, 2))
+        colour = agree / np.maximum(n_seen, 1)
+    else:
+        colour = np.ones(len(depth_r))
+    return Comparison(depth_fit, visible, silhouette, colour, n_rendered)
+
+
+def sample_crop(image: np.ndarray, box: tuple[float, float, float, float], cells: int) -> np.ndarray:
+    """Nearest-pixel samples of an image at the centres of a cells × cells grid over box."""
+    x0, y0, x1, y1 = box
+    h, w = image.shape[:2]
+    centres = (np.arange(cells) + 0.5) / cells
+    u = np.clip(np.rint(x0 - 0.5 + centres * (x1 - x0)), 0, w - 1).astype(np.int64)
+    v = np.clip(np.rint(y0 - 0.5 + centres * (y1 - y0)), 0, h - 1).astype(np.int64)
+    out = image[v[:, None], u[None, :]]
+    off = ((u < 0) | (u >= w))[None, :] | ((v < 0) | (v >= h))[:, None]
+    return np.where(off[..., None] if out.ndim == 3 else off, 0, out)
+
+
+def score_poses(
+    obs: Observation,
+    obj: TrackedObject,
+    X_CO: np.ndarray,
+    box: tuple[float, float, float, float],
+    cells: int = 48,
+    use_colour: bool = True,
+    chunk: int = 128,
+) -> Comparison:
+    """Render-and-compare of poses (B, 4, 4) in one image region, at cells × cells."""
+    K_crop = crop_intrinsics(obs.K, box, (cells, cells))
+    depth_o = sample_crop(obs.depth, box, cells)
+    mask_o = None if obs.mask is None else sample_crop(obs.mask, box, cells).astype(bool)
+    rgb_o = None if obs.rgb is None or not use_colour else sample_crop(obs.rgb, box, cells).astype(np.float32)
+    parts = []
+    for start in range(0, len(X_CO), chunk):
+        r = obj.renderer.render(
+            K_crop, X_CO[start : start + chunk], (cells, cells), colours=rgb_o is not None
+        )
+        parts.append(compare(r.depth, depth_o, r.colour, rgb_o, mask_o))
+    return Comparison(
+        *(np.concatenate([getattr(p, f) for p in parts]) for f in Comparison.__dataclass_fields__)
+    )
+
+
+def square_box(box, scale: float = 1.0) -> tuple[float, float, float, float]:
+    """The square around a box's centre with the box's larger side times scale."""
+    x0, y0, x1, y1 = box
+    side = max(x1 - x0, y1 - y0) * scale
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    return cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2
+
+
+def confidence(obs: Observation, obj: TrackedObject, X_CO: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """(depth fit, visible share, rendered depth (H, W)) of one pose at the image's own resolution."""
+    depth_r = obj.render_in_image(obs.K, X_CO, obs.size)
+    if not (depth_r > 0).any():
+        return 0.0, 0.0, depth_r
+    c = compare(depth_r[None], obs.depth)
+    return float(c.depth_fit[0]), float(c.visible[0]), depth_r

@@ -1,0 +1,145 @@
+"""Frame-to-frame tracking of one object: constant-velocity prediction, refinement, lose and recover."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from spot_pipeline.geometry import interpolate, invert
+from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.refine import RefineConfig, refine
+from spot_pipeline.tracking.register import RegisterConfig, register
+from spot_pipeline.tracking.score import confidence
+
+TRACKED, LOST, REINIT = "tracked", "lost", "reinit"
+
+
+@dataclass
+class TrackConfig:
+    """Per-frame refinement and the two thresholds on the render-and-compare confidence."""
+
+    refine: RefineConfig = field(
+        default_factory=lambda: RefineConfig(renders=3, iterations=3, window_px=(8, 6, 4, 3, 2, 2, 1))
+    )
+    lose: float = 0.5  # confidence below this: the object is lost
+    recover: float = 0.7  # confidence needed to take it back
+    min_visible: float = 0.2  # share of the object's pixels that must be unoccluded to judge it
+    velocity: float = 0.8  # share of the last frame's motion carried into the prediction
+    search_every: int = 3  # while lost, a wider search after this many frames, the wait doubling (to 30)
+    search_every_max: int = 30
+    register: RegisterConfig = field(default_factory=RegisterConfig)
+
+
+@dataclass
+class TrackStep:
+    """The tracker's answer for one frame."""
+
+    X_CO: np.ndarray
+    X_WO: np.ndarray
+    confidence: float
+    status: str
+    rendered: np.ndarray  # (H, W) rendered z-depth at the reported pose (0 off the object)
+
+
+def _perturbations(seed: int = 0) -> list[np.ndarray]:
+    """Small pose offsets (object frame) for a local search: rotations up to 20°, shifts up to 3 cm."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for angle, shift in (
+        (0.0, 0.0),
+        (np.radians(10), 0.0),
+        (np.radians(20), 0.0),
+        (0.0, 0.015),
+        (0.0, 0.03),
+        (np.radians(12), 0.02),
+    ):
+        for _ in range(1 if angle == 0 and shift == 0 else 4):
+            X = np.eye(4)
+            axis = rng.normal(size=3)
+            X[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+            direction = rng.normal(size=3)
+            X[:3, 3] = direction / np.linalg.norm(direction) * shift
+            out.append(X)
+    return out
+
+
+class ObjectTracker:
+    """Tracks one object through a capture, given its frame-0 pose."""
+
+    def __init__(self, obj: TrackedObject, X_WO: np.ndarray, config: TrackConfig | None = None) -> None:
+        self.obj, self.config = obj, config or TrackConfig()
+        self.history = [np.array(X_WO, np.float64)]  # world poses of the last frames
+        self.status = TRACKED
+        self.lost_frames = 0
+        self.next_search = 0  # lost frames until the next wide search
+        self.wait = self.config.search_every
+        self.perturbations = _perturbations()
+
+    def _predict(self) -> np.ndarray:
+        if len(self.history) < 2 or self.status == LOST:
+            return self.history[-1]
+        step = invert(self.history[-2]) @ self.history[-1]  # last motion in the object's own frame
+        return self.history[-1] @ interpolate(np.eye(4), step, self.config.velocity)
+
+    def _judge(self, obs: Observation, X_CO: np.ndarray) -> tuple[float, bool, np.ndarray]:
+        """(confidence, whether enough of the object is in view and unhidden to judge, rendered depth)."""
+        fit, visible, rendered = confidence(obs, self.obj, X_CO)
+        judged = visible >= self.config.min_visible and int((rendered > 0).sum()) >= 20
+        return fit, judged, rendered
+
+    def _search(self, obs: Observation, X_CO: np.ndarray, redetect: Callable | None) -> np.ndarray | None:
+        """A wider search when refinement from the prediction fails: perturbed starts, then re-detection;
+        the pose found, or None when nothing reaches the recover threshold."""
+        cheap = RefineConfig(renders=2, iterations=3, window_px=(6, 4, 2), cells=28, max_points=200)
+        best, best_fit = None, -1.0
+        for offset in self.perturbations:
+            candidate = refine(obs, self.obj, X_CO @ offset, cheap).X_CO
+            fit, judged, _ = self._judge(obs, candidate)
+            if judged and fit > best_fit:
+                best, best_fit = candidate, fit
+        if best_fit < self.config.recover:
+            mask = redetect() if redetect is not None else None
+            if mask is not None and mask.any():
+                found = register(Observation(obs.depth, obs.K, obs.rgb, mask), self.obj, self.config.register)
+                if found is not None:
+                    fit, judged, _ = self._judge(obs, found.X_CO)
+                    if judged and fit > best_fit:
+                        best, best_fit = found.X_CO, fit
+        if best is None or best_fit < self.config.recover:
+            return None
+        return refine(obs, self.obj, best, self.config.refine).X_CO
+
+    def step(self, obs: Observation, X_WC: np.ndarray, redetect: Callable | None = None) -> TrackStep:
+        """Track into the next frame; `redetect()` may return the object's mask when it is lost."""
+        config = self.config
+        X_CW = invert(X_WC)
+        X_CO_pred = X_CW @ self._predict()
+        X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
+        fit, judged, rendered = self._judge(obs, X_CO)
+        if self.status == TRACKED and judged and fit >= config.lose:
+            status = TRACKED
+        elif self.status == LOST and judged and fit >= config.recover:
+            status = REINIT
+        else:
+            if self.status == TRACKED:
+                self.lost_frames, self.next_search, self.wait = 0, 0, config.search_every
+            else:
+                self.lost_frames += 1
+            found = None
+            if self.lost_frames >= self.next_search and self.obj.in_view(obs.K, X_CO_pred, obs.size):
+                found = self._search(obs, X_CO_pred, redetect)
+                if found is None:  # searching costs; an object that stays hidden is looked for less often
+                    self.next_search = self.lost_frames + self.wait
+                    self.wait = min(2 * self.wait, config.search_every_max)
+            if found is not None:
+                X_CO, status = found, REINIT
+            else:
+                X_CO, status = X_CO_pred, LOST  # hold the prediction: nothing trustworthy was seen
+            fit, judged, rendered = self._judge(obs, X_CO)
+        self.status = LOST if status == LOST else TRACKED
+        X_WO = X_WC @ X_CO
+        self.history = [*self.history[-1:], X_WO]
+        return TrackStep(X_CO, X_WO, float(fit if judged else 0.0), status, rendered)
