@@ -21,6 +21,7 @@ from spot_pipeline.tracking.model import TrackedObject
 INSTANCE = {"source": 2, "target": 3}
 METHODS = ("render-compare", "icp", "point-tracking")
 MIN_VISIBLE = 0.1  # frames where less of the object is seen are not scored (BOP's convention)
+RIGHT_M = 0.01  # a track counts as right again once ADD-S stays below this (and 10% of the diameter)
 
 
 def synth_config(task: str, demos: int, seed: int, **extra) -> SynthConfig:
@@ -154,9 +155,9 @@ def _score_capture(
 
 
 def _recovery(row: dict, case: str) -> dict:
-    """Frames from the object being visible and settled after the event to the track being right again."""
+    """Frames from the object being visible again after the event to the track staying right for 10 frames."""
     adds, seen = np.array(row.pop("adds")), np.array(row.pop("visible"))
-    good = adds < 0.1 * row.pop("diameter")
+    good = adds < min(0.1 * row.pop("diameter"), RIGHT_M)
     row.pop("status")
     if case == "slip":
         event = int(row.pop("slip_frame"))

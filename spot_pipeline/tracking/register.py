@@ -13,6 +13,7 @@ from spot_pipeline.render import crop_intrinsics
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.score import Comparison, sample_crop, score_poses, square_box
+from spot_pipeline.tracking.spin import best_spin, symmetry_axis
 
 
 @dataclass
@@ -151,6 +152,11 @@ def register(
     rescored = score_poses(obs, obj, refined, box, 64)
     winner = int(np.argmax(rescored.value))
     X_final = refine(masked, obj, refined[winner], config.final).X_CO
+    # The mask may come from a detector that guessed the turn of a near-symmetric object; the depth
+    # and colours around it have the last word.
+    turned, _ = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, symmetry_axis(obj))
+    if turned is not None:
+        X_final = refine(masked, obj, turned, config.final).X_CO
     final: Comparison = score_poses(obs, obj, X_final[None], box, 64)
     return Registration(
         X_final, float(final.value[0]), float(final.depth_fit[0]), float(final.silhouette[0]), len(X)

@@ -13,6 +13,7 @@ from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.register import RegisterConfig, register
 from spot_pipeline.tracking.score import confidence
+from spot_pipeline.tracking.spin import best_spin, symmetry_axis
 
 TRACKED, LOST, REINIT = "tracked", "lost", "reinit"
 
@@ -27,9 +28,11 @@ class TrackConfig:
     lose: float = 0.5  # confidence below this: the object is lost
     recover: float = 0.7  # confidence needed to take it back
     min_visible: float = 0.2  # share of the object's pixels that must be unoccluded to judge it
-    velocity: float = 0.8  # share of the last frame's motion carried into the prediction
+    velocity: float = 0.8  # share of the last frame's movement of the object's centre carried forward
+    spin_velocity: float = 0.3  # the same for its rotation (kept low: momentum spins a hidden handle)
     search_every: int = 3  # while lost, a wider search after this many frames, the wait doubling (to 30)
     search_every_max: int = 30
+    spin_every: int = 6  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
     register: RegisterConfig = field(default_factory=RegisterConfig)
 
 
@@ -76,13 +79,22 @@ class ObjectTracker:
         self.lost_frames = 0
         self.next_search = 0  # lost frames until the next wide search
         self.wait = self.config.search_every
+        self.axis = symmetry_axis(obj)
+        self.pending_turn = 0
+        self.frames = 0
         self.perturbations = _perturbations()
 
     def _predict(self) -> np.ndarray:
         if len(self.history) < 2 or self.status == LOST:
             return self.history[-1]
-        step = invert(self.history[-2]) @ self.history[-1]  # last motion in the object's own frame
-        return self.history[-1] @ interpolate(np.eye(4), step, self.config.velocity)
+        previous, last = self.history[-2], self.history[-1]
+        centre = self.obj.centre_O
+        moved = (last[:3, :3] @ centre + last[:3, 3]) - (previous[:3, :3] @ centre + previous[:3, 3])
+        turn = interpolate(np.eye(4), last @ invert(previous), self.config.spin_velocity)[:3, :3]
+        X = last.copy()  # rotate about the centre by part of the last turn, move the centre on
+        X[:3, :3] = turn @ last[:3, :3]
+        X[:3, 3] = (last[:3, :3] @ centre + last[:3, 3]) + self.config.velocity * moved - X[:3, :3] @ centre
+        return X
 
     def _judge(self, obs: Observation, X_CO: np.ndarray) -> tuple[float, bool, np.ndarray]:
         """(confidence, whether enough of the object is in view and unhidden to judge, rendered depth)."""
@@ -119,8 +131,21 @@ class ObjectTracker:
         X_CO_pred = X_CW @ self._predict()
         X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
         fit, judged, rendered = self._judge(obs, X_CO)
+        self.frames += 1
         if self.status == TRACKED and judged and fit >= config.lose:
             status = TRACKED
+            if config.spin_every and self.frames % config.spin_every == 0 and fit >= config.recover:
+                turned, turn = best_spin(obs, self.obj, X_CO, self.axis)
+                # A turn is taken only when two checks in a row agree on it (a passing hand can fool one).
+                steps = 24
+                gap = (turn - self.pending_turn + steps // 2) % steps - steps // 2
+                confirmed = turn != 0 and self.pending_turn != 0 and abs(gap) <= 1
+                self.pending_turn = 0 if confirmed else turn
+                if confirmed:
+                    X_turned = refine(obs, self.obj, turned, config.refine).X_CO
+                    fit_turned, judged_turned, rendered_turned = self._judge(obs, X_turned)
+                    if judged_turned and fit_turned >= fit - 0.02:  # the turn must not fit the depth worse
+                        X_CO, fit, judged, rendered = X_turned, fit_turned, judged_turned, rendered_turned
         elif self.status == LOST and judged and fit >= config.recover:
             status = REINIT
         else:
