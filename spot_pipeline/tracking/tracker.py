@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import interpolate, invert
 from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.redetect import colour_candidates, colour_histogram
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.register import RegisterConfig, register
 from spot_pipeline.tracking.score import confidence
@@ -30,10 +31,11 @@ class TrackConfig:
     min_visible: float = 0.2  # share of the object's pixels that must be unoccluded to judge it
     velocity: float = 0.8  # share of the last frame's movement of the object's centre carried forward
     spin_velocity: float = 0.3  # the same for its rotation (kept low: momentum spins a hidden handle)
-    search_every: int = 3  # while lost, a wider search after this many frames, the wait doubling (to 30)
-    search_every_max: int = 30
+    search_every: int = 2  # while lost, a wider search after this many frames, the wait growing (to 12)
+    search_every_max: int = 12
     spin_every: int = 6  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
     register: RegisterConfig = field(default_factory=RegisterConfig)
+    redetect: RegisterConfig = field(default_factory=lambda: RegisterConfig(subdivisions=1, refine_best=4))
 
 
 @dataclass
@@ -80,6 +82,7 @@ class ObjectTracker:
         self.next_search = 0  # lost frames until the next wide search
         self.wait = self.config.search_every
         self.axis = symmetry_axis(obj)
+        self.colours = colour_histogram(obj)
         self.pending_turn = 0
         self.frames = 0
         self.perturbations = _perturbations()
@@ -113,13 +116,19 @@ class ObjectTracker:
             if judged and fit > best_fit:
                 best, best_fit = candidate, fit
         if best_fit < self.config.recover:
-            mask = redetect() if redetect is not None else None
-            if mask is not None and mask.any():
-                found = register(Observation(obs.depth, obs.K, obs.rgb, mask), self.obj, self.config.register)
-                if found is not None:
-                    fit, judged, _ = self._judge(obs, found.X_CO)
+            masks = list(colour_candidates(obs, self.obj, self.colours)) if self.colours is not None else []
+            found = redetect() if redetect is not None else None
+            masks += [found] if found is not None and found.any() else []
+            for mask in masks:
+                registered = register(
+                    Observation(obs.depth, obs.K, obs.rgb, mask), self.obj, self.config.redetect
+                )
+                if registered is not None:
+                    fit, judged, _ = self._judge(obs, registered.X_CO)
                     if judged and fit > best_fit:
-                        best, best_fit = found.X_CO, fit
+                        best, best_fit = registered.X_CO, fit
+                if best_fit >= self.config.recover:
+                    break
         if best is None or best_fit < self.config.recover:
             return None
         return refine(obs, self.obj, best, self.config.refine).X_CO
@@ -158,7 +167,7 @@ class ObjectTracker:
                 found = self._search(obs, X_CO_pred, redetect)
                 if found is None:  # searching costs; an object that stays hidden is looked for less often
                     self.next_search = self.lost_frames + self.wait
-                    self.wait = min(2 * self.wait, config.search_every_max)
+                    self.wait = min(int(1.5 * self.wait) + 1, config.search_every_max)
             if found is not None:
                 X_CO, status = found, REINIT
             else:
@@ -166,5 +175,6 @@ class ObjectTracker:
             fit, judged, rendered = self._judge(obs, X_CO)
         self.status = LOST if status == LOST else TRACKED
         X_WO = X_WC @ X_CO
-        self.history = [*self.history[-1:], X_WO]
+        # After a re-initialisation the jump from the held pose is no motion to carry forward.
+        self.history = [X_WO] if status == REINIT else [*self.history[-1:], X_WO]
         return TrackStep(X_CO, X_WO, float(fit if judged else 0.0), status, rendered)

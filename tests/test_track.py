@@ -1,0 +1,186 @@
+"""Track: render-and-compare registration and tracking, the baselines, metrics and the renderer,
+against the synthetic ground truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import trimesh
+
+from spot_pipeline import runner
+from spot_pipeline.capture import Capture
+from spot_pipeline.geometry import make_pose, pose_from_quat
+from spot_pipeline.metrics import add, add_s, auc, mask_iou
+from spot_pipeline.render import MeshRenderer, crop_intrinsics
+from spot_pipeline.synth.generate import SynthConfig, generate
+from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.register import register
+from stages.track import POSE_COLUMNS, load_masks
+
+INSTANCE = {"source": 2, "target": 3}
+SMALL = dict(objects="mesh", rgb_size=(320, 240), depth_size=(160, 120), fps=10.0)
+
+
+def _track(folder: Path, method: str = "render-compare") -> Path:
+    plan = runner.make_plan(folder, overrides={"track": {"method": method}}, until="track")
+    outcomes = runner.run_plan(plan)
+    assert all(o.error is None for o in outcomes), [str(o.error) for o in outcomes]
+    node = next(n for n in plan.nodes if n.stage.name == "track")
+    return plan.cache.entry_dir("track", node.key) / "out"
+
+
+@pytest.fixture(scope="module")
+def mug_demo(tmp_path_factory) -> Path:
+    """One mug-on-coaster demo (hand, handheld phone, sensor noise), meshes given, small and at 10 fps."""
+    folder = tmp_path_factory.mktemp("track")
+    generate(SynthConfig("mug-on-coaster", demos=1, seed=4, **SMALL), folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def tracked(mug_demo) -> Path:
+    """The render-and-compare track of the demo."""
+    return _track(mug_demo)
+
+
+def _poses(table: dict, role: str, prefix: str = "") -> np.ndarray:
+    rows = np.array(table["role"]) == role
+    order = np.argsort(np.array(table["frame_index"])[rows])
+    q = np.stack([np.array(table[prefix + c])[rows][order] for c in ("qx", "qy", "qz", "qw")], axis=1)
+    t = np.stack([np.array(table[prefix + c])[rows][order] for c in ("tx", "ty", "tz")], axis=1)
+    return np.stack([pose_from_quat(a, b) for a, b in zip(q, t, strict=True)])
+
+
+def _capture(folder: Path) -> Capture:
+    plan = runner.make_plan(folder, until="ingest")
+    node = next(n for n in plan.nodes if n.subject == "demo_000")
+    return Capture(plan.cache.entry_dir("ingest", node.key) / "out")
+
+
+def _objects(folder: Path) -> dict[str, TrackedObject]:
+    names = json.loads((folder / "gt" / "demo_000" / "info.json").read_text())["objects"]
+    return {
+        r: TrackedObject(n, trimesh.load(folder / "gt" / "meshes" / f"{n}.ply")) for r, n in names.items()
+    }
+
+
+def test_tracks_match_ground_truth(mug_demo, tracked):
+    table = pq.read_table(tracked / "tracks.parquet")
+    expected = ["frame_index", "timestamp", "role", "object", *POSE_COLUMNS, *("w" + c for c in POSE_COLUMNS)]
+    assert table.column_names == [*expected, "confidence", "status"]
+    assert str(table.schema.field("frame_index").type) == "int32"
+    data = table.to_pydict()
+    assert set(data["status"]) <= {"tracked", "lost", "reinit"}
+    truth = np.load(mug_demo / "gt" / "demo_000" / "poses.npz")
+    cameras = (
+        Capture(runner.make_plan(mug_demo, until="ingest").cache.root).X_WC
+        if False
+        else truth["X_WC_reported"]
+    )
+    for role, obj in _objects(mug_demo).items():
+        X_CO, X_WO = _poses(data, role), _poses(data, role, "w")
+        np.testing.assert_allclose(X_WO, cameras @ X_CO, atol=1e-6)  # world = the capture's camera · camera
+        errors = add_s(X_CO, truth[f"X_CO_{role}"], obj.samples_O)
+        assert errors[0] < 0.1 * obj.diameter  # registration from the segment mask
+        assert auc(errors) > 93.0, (role, auc(errors))
+        if role == "source":  # the handle fixes the mug's turn: ADD, not only ADD-S
+            assert auc(add(X_CO, truth["X_CO_source"], obj.samples_O)) > 85.0
+
+
+def test_rendered_masks_match_ground_truth(mug_demo, tracked):
+    for role, obj in _objects(mug_demo).items():
+        masks = load_masks(tracked / "masks" / f"{obj.name}.npz")
+        assert masks.shape[1:] == (120, 160)
+        ious = []
+        for i in range(0, len(masks), 5):
+            labels = cv2.imread(
+                str(mug_demo / "gt" / "demo_000" / "masks" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED
+            )
+            if (labels == INSTANCE[role]).sum() > 50:
+                # The rendered mask is the whole object; the true one only what is not hidden.
+                visible = masks[i] & ~np.isin(labels, [INSTANCE[r] for r in INSTANCE if r != role] + [4])
+                ious.append(mask_iou(visible, labels == INSTANCE[role]))
+        assert np.median(ious) > 0.75, ious
+
+
+def test_render_compare_beats_the_baselines(mug_demo, tracked):
+    truth = np.load(mug_demo / "gt" / "demo_000" / "poses.npz")
+    obj = _objects(mug_demo)["source"]
+    scores = {}
+    for method, entry in (
+        ("render-compare", tracked),
+        ("icp", _track(mug_demo, "icp")),
+        ("point-tracking", _track(mug_demo, "point-tracking")),
+    ):
+        X_CO = _poses(pq.read_table(entry / "tracks.parquet").to_pydict(), "source")
+        scores[method] = auc(add_s(X_CO, truth["X_CO_source"], obj.samples_O))
+        report = json.loads((entry / "track.json").read_text())
+        assert report["method"] == method and report["objects"]["source"]["tracking_fps"] > 0
+    assert scores["render-compare"] > scores["icp"] and scores["render-compare"] > scores["point-tracking"], (
+        scores
+    )
+
+
+def test_registration_from_true_mask(mug_demo):
+    frame = _capture(mug_demo).frame(0)
+    truth = np.load(mug_demo / "gt" / "demo_000" / "poses.npz")
+    labels = cv2.imread(str(mug_demo / "gt" / "demo_000" / "masks" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    for role, obj in _objects(mug_demo).items():
+        found = register(Observation(frame.depth, frame.K, frame.rgb, labels == INSTANCE[role]), obj)
+        assert add_s(found.X_CO, truth[f"X_CO_{role}"][0], obj.samples_O)[0] < 0.05 * obj.diameter
+        assert found.hypotheses >= 42 * 12
+
+
+def test_tracking_recovers_after_the_phone_looks_away(tmp_path):
+    generate(SynthConfig("mug-on-coaster", demos=1, seed=2, look_away=(0.3, 8), **SMALL), tmp_path)
+    data = pq.read_table(_track(tmp_path) / "tracks.parquet").to_pydict()
+    truth = np.load(tmp_path / "gt" / "demo_000" / "poses.npz")
+    obj = _objects(tmp_path)["source"]
+    errors = add_s(_poses(data, "source"), truth["X_CO_source"], obj.samples_O)
+    status = np.array(data["status"])[np.array(data["role"]) == "source"]
+    hidden = [
+        i
+        for i in range(len(errors))
+        if not (
+            cv2.imread(str(tmp_path / "gt" / "demo_000" / "masks" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+            == 2
+        ).any()
+    ]
+    assert len(hidden) >= 6 and (status[hidden] == "lost").mean() > 0.5  # it knows it cannot see the mug
+    back = hidden[-1] + 1
+    assert np.all(errors[back + 5 : back + 15] < 0.01), errors[back : back + 15]
+    assert "reinit" in status[back : back + 6]
+
+
+def test_metrics_against_known_poses():
+    rng = np.random.default_rng(0)
+    angle = rng.uniform(0, 2 * np.pi, 4000)
+    ring = np.stack([0.05 * np.cos(angle), 0.05 * np.sin(angle), rng.uniform(0, 0.1, 4000)], axis=1)
+    shifted = make_pose(t=[0.01, 0, 0])
+    assert add(shifted, np.eye(4), ring)[0] == pytest.approx(0.01)
+    turned = make_pose(cv2.Rodrigues(np.array([0, 0, 0.7]))[0])
+    assert add(turned, np.eye(4), ring)[0] > 0.03  # a turned cylinder is far by ADD …
+    assert add_s(turned, np.eye(4), ring)[0] < 0.002  # … and right by ADD-S
+    assert auc(np.full(10, 0.02)) == pytest.approx(80.0, abs=0.2)
+    assert auc(np.zeros(5)) == pytest.approx(100.0, abs=0.2) and auc(np.full(3, 0.2)) == 0.0
+
+
+def test_batched_and_cropped_renders_agree():
+    mesh = trimesh.creation.box((0.1, 0.06, 0.04))
+    renderer = MeshRenderer(mesh)
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    poses = np.stack(
+        [make_pose(cv2.Rodrigues(np.array([0.3 * k, 0.2, 0.1]))[0], [0.01 * k, 0, 0.5]) for k in range(3)]
+    )
+    batch = renderer.render(K, poses, (160, 120)).depth
+    for k in range(3):
+        np.testing.assert_allclose(batch[k], renderer.depth(K, poses[k], (160, 120)), atol=1e-6)
+    # A crop of the image at its own pixel size is the same pixels of the full render.
+    crop = renderer.render(crop_intrinsics(K, (40, 30, 120, 90), (80, 60)), poses[:1], (80, 60)).depth[0]
+    np.testing.assert_allclose(crop, batch[0][30:90, 40:120], atol=1e-5)
+    assert (batch[0] > 0).sum() > 500
