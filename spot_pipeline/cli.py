@@ -167,6 +167,12 @@ def synth(
     ),
     drift_mm: float = typer.Option(4.0, "--drift-mm", help="Odometry drift reached by the end of a capture."),
     drift_deg: float = typer.Option(0.25, "--drift-deg", help="Rotational odometry drift by the end."),
+    slip: str | None = typer.Option(
+        None, "--slip", help="SHARE,DEG,M: the source jumps in the hand at that share of the held phase."
+    ),
+    look_away: str | None = typer.Option(
+        None, "--look-away", help="SHARE,FRAMES: the phone turns away from the scene at that share of a demo."
+    ),
     rrd: bool = typer.Option(False, "--rrd", help="Also log the scene to OUT/synth.rrd."),
 ) -> None:
     """Write synthetic iPhone demonstrations with ground truth, ready for `spot-pipeline run`."""
@@ -194,9 +200,26 @@ def synth(
         rrd=rrd,
         drift_m=drift_mm / 1000.0,
         drift_deg=drift_deg,
+        slip=_numbers(slip, "--slip", 3),
+        look_away=_numbers(look_away, "--look-away", 2),
     )
+    if config.look_away is not None:
+        config.look_away = (config.look_away[0], int(config.look_away[1]))
     summary = generate(config, out)
     console.print(f"wrote {len(summary['captures'])} captures to {out}; run: spot-pipeline run {out}")
+
+
+def _numbers(text: str | None, option: str, count: int) -> tuple[float, ...] | None:
+    """Comma-separated numbers of an option, or None when it is not given."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count:
+        raise InputError(None, f"{option} {text}: expected {count} comma-separated numbers")
+    return values
 
 
 BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track")

@@ -14,6 +14,7 @@ import pyarrow.parquet as pq
 import trimesh
 
 from spot_pipeline import progress, viz
+from spot_pipeline.camera import backproject
 from spot_pipeline.capture import Capture
 from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import pose_to_quat
@@ -70,6 +71,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     trackers, report = {}, {"method": params.method, "objects": {}}
     for role, obj in objects.items():
         mask = cv2.imread(str(segment / "masks" / f"{obj.name}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        _check_units(obj, first, mask, segment / "masks" / f"{obj.name}.png")
         extra = detections.get(role, {}).get("X_CO")
         started = time.perf_counter()
         found = register(
@@ -124,6 +126,21 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
             mean_confidence=round(float(np.mean([r["confidence"] for r in rows if r["role"] == role])), 4),
         )
     (out_dir / "track.json").write_text(json.dumps(report, indent=2))
+
+
+def _check_units(obj: TrackedObject, frame, mask: np.ndarray, where: Path) -> None:
+    """A mesh in millimetres (or one far from the object's size) cannot be registered: say so."""
+    points = backproject(frame.K, frame.depth, mask)
+    if len(points) < 20:
+        raise InputError(where, "the mask has no valid depth to register from")
+    lo, hi = np.percentile(points, [5, 95], axis=0)
+    seen = float(np.linalg.norm(hi - lo))
+    if not 0.2 < obj.diameter / max(seen, 1e-6) < 5.0:
+        raise InputError(
+            where,
+            f"mesh {obj.name} is {obj.diameter:.3g} m across but the masked object is about {seen:.3g} m: "
+            "check the mesh's units",
+        )
 
 
 def _make_tracker(params: Params, obj: TrackedObject, X_WO: np.ndarray, register_config: RegisterConfig):
