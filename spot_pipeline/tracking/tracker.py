@@ -13,7 +13,7 @@ from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.redetect import colour_candidates, colour_histogram
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.register import RegisterConfig, register
-from spot_pipeline.tracking.score import confidence
+from spot_pipeline.tracking.score import confidence, score_poses, square_box
 from spot_pipeline.tracking.spin import best_spin, symmetry_axis
 
 TRACKED, LOST, REINIT = "tracked", "lost", "reinit"
@@ -33,6 +33,10 @@ class TrackConfig:
     spin_velocity: float = 0.3  # the same for its rotation (kept low: momentum spins a hidden handle)
     search_every: int = 2  # while lost, a wider search after this many frames, the wait growing (to 12)
     search_every_max: int = 12
+    max_jump_m: float = 0.06  # re-detections must lie within this of where the object was last seen,
+    lost_speed_m: float = 0.02  # plus this per frame it has been lost (0.6 m/s at 30 fps),
+    max_reach_m: float = 0.4  # and never farther than this
+    min_colour: float = 0.5  # colour agreement a re-detection needs
     spin_every: int = 6  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
     register: RegisterConfig = field(default_factory=RegisterConfig)
     redetect: RegisterConfig = field(default_factory=lambda: RegisterConfig(subdivisions=1, refine_best=4))
@@ -84,6 +88,7 @@ class ObjectTracker:
         self.axis = symmetry_axis(obj)
         self.colours = colour_histogram(obj)
         self.pending_turn = 0
+        self.last_seen = self.history[-1]
         self.frames = 0
         self.perturbations = _perturbations()
 
@@ -105,7 +110,39 @@ class ObjectTracker:
         judged = visible >= self.config.min_visible and int((rendered > 0).sum()) >= 20
         return fit, judged, rendered
 
-    def _search(self, obs: Observation, X_CO: np.ndarray, redetect: Callable | None) -> np.ndarray | None:
+    def _reachable(self, X_CO: np.ndarray, X_CW: np.ndarray) -> bool:
+        """Whether the object could have got from where it was last seen to X_CO in the frames since:
+        a re-detection elsewhere is a different thing that looks alike."""
+        seen = self.history[-1] if self.lost_frames == 0 else self.last_seen
+        centre = self.obj.centre_O
+        here = invert(X_CW) @ np.r_[X_CO[:3, :3] @ centre + X_CO[:3, 3], 1.0]
+        there = seen[:3, :3] @ centre + seen[:3, 3]
+        reach = min(
+            self.config.max_jump_m + self.config.lost_speed_m * self.lost_frames, self.config.max_reach_m
+        )
+        return float(np.linalg.norm(here[:3] - there)) <= reach
+
+    def _mask_pose(self, obs: Observation, mask: np.ndarray, X_CO: np.ndarray) -> np.ndarray:
+        """X_CO moved so the object's centre sits at the mask's median point (for a reach test)."""
+        points = obs.points_C[mask & obs.valid]
+        moved = X_CO.copy()
+        if len(points):
+            moved[:3, 3] += np.median(points, axis=0) - (X_CO[:3, :3] @ self.obj.centre_O + X_CO[:3, 3])
+        return moved
+
+    def _colours_agree(self, obs: Observation, X_CO: np.ndarray) -> bool:
+        """Whether the posed mesh's colours match the image (depth alone is fooled by a table top)."""
+        box = self.obj.box(obs.K, X_CO)
+        if box is None or obs.rgb is None or not self.obj.renderer.has_colour:
+            return box is not None
+        return (
+            float(score_poses(obs, self.obj, X_CO[None], square_box(box), 40).colour[0])
+            >= self.config.min_colour
+        )
+
+    def _search(
+        self, obs: Observation, X_CO: np.ndarray, redetect: Callable | None, X_CW: np.ndarray
+    ) -> np.ndarray | None:
         """A wider search when refinement from the prediction fails: perturbed starts, then re-detection;
         the pose found, or None when nothing reaches the recover threshold."""
         cheap = RefineConfig(renders=2, iterations=3, window_px=(6, 4, 2), cells=28, max_points=200)
@@ -120,10 +157,16 @@ class ObjectTracker:
             found = redetect() if redetect is not None else None
             masks += [found] if found is not None and found.any() else []
             for mask in masks:
+                if not self._reachable(self._mask_pose(obs, mask, X_CO), X_CW):
+                    continue  # too far from where it was last seen: not worth registering
                 registered = register(
                     Observation(obs.depth, obs.K, obs.rgb, mask), self.obj, self.config.redetect
                 )
-                if registered is not None:
+                if (
+                    registered is not None
+                    and self._reachable(registered.X_CO, X_CW)
+                    and self._colours_agree(obs, registered.X_CO)
+                ):
                     fit, judged, _ = self._judge(obs, registered.X_CO)
                     if judged and fit > best_fit:
                         best, best_fit = registered.X_CO, fit
@@ -160,11 +203,12 @@ class ObjectTracker:
         else:
             if self.status == TRACKED:
                 self.lost_frames, self.next_search, self.wait = 0, 0, config.search_every
+                self.last_seen = self.history[-1]
             else:
                 self.lost_frames += 1
             found = None
             if self.lost_frames >= self.next_search and self.obj.in_view(obs.K, X_CO_pred, obs.size):
-                found = self._search(obs, X_CO_pred, redetect)
+                found = self._search(obs, X_CO_pred, redetect, X_CW)
                 if found is None:  # searching costs; an object that stays hidden is looked for less often
                     self.next_search = self.lost_frames + self.wait
                     self.wait = min(int(1.5 * self.wait) + 1, config.search_every_max)
