@@ -128,8 +128,11 @@ class FrameScene:
 
     def cast(self, K: np.ndarray, width: int, height: int, X_WC: np.ndarray, shade: bool) -> Hits:
         """Cast one ray per pixel centre of a pinhole camera (OpenCV axes) at X_WC."""
+        # open3d puts pixel centres at u + ½; the project's K has them at integers (DESIGN.md §3).
+        K_o3d = np.array(K, np.float64)
+        K_o3d[:2, 2] += 0.5
         rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-            o3d.core.Tensor(K), o3d.core.Tensor(invert(X_WC)), width, height
+            o3d.core.Tensor(K_o3d), o3d.core.Tensor(invert(X_WC)), width, height
         )
         result = self.scene.cast_rays(rays)
         t_hit = result["t_hit"].numpy()

@@ -25,7 +25,7 @@ class Axis:
 
 
 def _mismatch(tree: cKDTree, points: np.ndarray, direction: np.ndarray, point: np.ndarray) -> float:
-    turns = Rotation.from_rotvec(np.outer(np.radians([45, 90, 135, 180]), direction)).as_matrix()
+    turns = Rotation.from_rotvec(np.outer(np.radians([60, 120, 180]), direction)).as_matrix()
     return float(np.mean([tree.query((points - point) @ R.T + point)[0].mean() for R in turns]))
 
 
@@ -40,7 +40,7 @@ def symmetry_axis(obj: TrackedObject) -> Axis:
     cached = getattr(obj, "_spin_axis", None)
     if cached is not None:
         return cached
-    points = obj.samples_O[:: max(len(obj.samples_O) // 800, 1)]
+    points = obj.samples_O[:: max(len(obj.samples_O) // 500, 1)]
     centroid = points.mean(axis=0)
     _, vectors = np.linalg.eigh(np.cov((points - centroid).T))
     tree = cKDTree(points)

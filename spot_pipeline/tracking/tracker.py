@@ -31,13 +31,13 @@ class TrackConfig:
     min_visible: float = 0.2  # share of the object's pixels that must be unoccluded to judge it
     velocity: float = 0.8  # share of the last frame's movement of the object's centre carried forward
     spin_velocity: float = 0.3  # the same for its rotation (kept low: momentum spins a hidden handle)
-    search_every: int = 2  # while lost, a wider search after this many frames, the wait growing (to 12)
-    search_every_max: int = 12
+    search_every: int = 2  # while lost, a wider search after this many frames, the wait growing (to 20)
+    search_every_max: int = 20
     max_jump_m: float = 0.06  # re-detections must lie within this of where the object was last seen,
     lost_speed_m: float = 0.02  # plus this per frame it has been lost (0.6 m/s at 30 fps),
     max_reach_m: float = 0.4  # and never farther than this
     min_colour: float = 0.5  # colour agreement a re-detection needs
-    spin_every: int = 6  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
+    spin_every: int = 10  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
     register: RegisterConfig = field(default_factory=RegisterConfig)
     redetect: RegisterConfig = field(default_factory=lambda: RegisterConfig(subdivisions=1, refine_best=4))
 
@@ -65,7 +65,7 @@ def _perturbations(seed: int = 0) -> list[np.ndarray]:
         (0.0, 0.03),
         (np.radians(12), 0.02),
     ):
-        for _ in range(1 if angle == 0 and shift == 0 else 4):
+        for _ in range(1 if angle == 0 and shift == 0 else 2):
             X = np.eye(4)
             axis = rng.normal(size=3)
             X[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
