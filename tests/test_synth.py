@@ -8,12 +8,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import open3d as o3d
 import pytest
 import trimesh
 from minimal_readers import read_r3d, read_stray
 
 from spot_pipeline.metrics import mask_iou
+from spot_pipeline.render import MeshRenderer
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.meshes import OBJECTS
 from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
@@ -26,15 +26,7 @@ def _capture(folder: Path, fmt: str) -> tuple[dict, Path]:
 
 
 def _render_mask(mesh: trimesh.Trimesh, X_CO: np.ndarray, K: np.ndarray, size) -> np.ndarray:
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
-    )
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(K), o3d.core.Tensor(X_CO), *size
-    )  # extrinsic maps object (= world) to camera
-    return np.isfinite(scene.cast_rays(rays)["t_hit"].numpy())
+    return MeshRenderer(mesh).depth(K, X_CO, size) > 0
 
 
 @pytest.mark.parametrize("fmt", ["stray", "r3d"])
