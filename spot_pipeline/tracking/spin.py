@@ -13,8 +13,6 @@ from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.score import chromaticity, sample_crop, square_box
 
-_DEBUG = False
-
 
 @dataclass
 class Axis:
@@ -89,9 +87,6 @@ def _scores(obs: Observation, obj: TrackedObject, candidates: np.ndarray, box, c
     explained = (agrees & observed[None]).sum(axis=(1, 2)) / max(int(observed.sum()), 1)
     behind = seen & (depth_o[None] > rendered.depth + 0.03)
     contradicted = behind.sum(axis=(1, 2)) / np.maximum(seen.sum(axis=(1, 2)), 1)
-    if _DEBUG:
-        for k in range(len(candidates)):
-            print(k, f"{explained[k]:.3f} {contradicted[k]:.3f}")
     return explained - contradicted
 
 
