@@ -45,6 +45,14 @@ def crop_intrinsics(
     return out
 
 
+def square_box(box, scale: float = 1.0) -> tuple[float, float, float, float]:
+    """The square around a box's centre with the box's larger side times scale."""
+    x0, y0, x1, y1 = box
+    side = max(x1 - x0, y1 - y0) * scale
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    return cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2
+
+
 class MeshRenderer:
     """A mesh in its own frame O, built into a raycasting scene once and rendered at many poses."""
 

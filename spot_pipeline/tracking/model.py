@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
 import trimesh
 
-from spot_pipeline.render import MeshRenderer, crop_intrinsics, pixel_rays
+from spot_pipeline.render import MeshRenderer, crop_intrinsics, pixel_rays, square_box
 
 
 @dataclass
@@ -46,7 +47,7 @@ class TrackedObject:
         self.samples_O = np.asarray(points)  # (S, 3) for ADD, ICP and the baselines
         self.sample_normals_O = np.asarray(mesh.face_normals[faces])
 
-    @property
+    @cached_property
     def diameter(self) -> float:
         """Largest distance between two surface samples (the ADD-S success scale)."""
         hull = trimesh.convex.convex_hull(self.samples_O).vertices
@@ -79,11 +80,7 @@ class TrackedObject:
         box = self.box(K, X_CO)
         if box is None:
             return None, None
-        x0, y0, x1, y1 = box
-        side = max(x1 - x0, y1 - y0)
-        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-        box = (cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2)
-        K_crop = crop_intrinsics(K, box, (cells, cells))
+        K_crop = crop_intrinsics(K, square_box(box), (cells, cells))
         return self.renderer.render(K_crop, X_CO[None], (cells, cells), normals, colours), K_crop
 
     def render_in_image(self, K: np.ndarray, X_CO: np.ndarray, size: tuple[int, int]) -> np.ndarray:

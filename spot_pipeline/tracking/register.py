@@ -9,10 +9,10 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from spot_pipeline.render import crop_intrinsics
+from spot_pipeline.render import crop_intrinsics, square_box
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import RefineConfig, refine
-from spot_pipeline.tracking.score import Comparison, sample_crop, score_poses, square_box
+from spot_pipeline.tracking.score import Comparison, sample_crop, score_poses
 from spot_pipeline.tracking.spin import best_spin, symmetry_axis
 
 

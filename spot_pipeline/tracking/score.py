@@ -107,14 +107,6 @@ def score_poses(
     )
 
 
-def square_box(box, scale: float = 1.0) -> tuple[float, float, float, float]:
-    """The square around a box's centre with the box's larger side times scale."""
-    x0, y0, x1, y1 = box
-    side = max(x1 - x0, y1 - y0) * scale
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    return cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2
-
-
 def confidence(obs: Observation, obj: TrackedObject, X_CO: np.ndarray) -> tuple[float, float, np.ndarray]:
     """(depth fit, visible share, rendered depth (H, W)) of one pose at the image's own resolution."""
     depth_r = obj.render_in_image(obs.K, X_CO, obs.size)

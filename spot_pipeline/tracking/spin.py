@@ -8,10 +8,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from spot_pipeline.render import crop_intrinsics
+from spot_pipeline.render import crop_intrinsics, square_box
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import RefineConfig, refine
-from spot_pipeline.tracking.score import chromaticity, sample_crop, square_box
+from spot_pipeline.tracking.score import chromaticity, sample_crop
 
 
 @dataclass

@@ -9,11 +9,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import interpolate, invert
+from spot_pipeline.render import square_box
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.redetect import colour_candidates, colour_histogram
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.register import RegisterConfig, register
-from spot_pipeline.tracking.score import confidence, score_poses, square_box
+from spot_pipeline.tracking.score import confidence, score_poses
 from spot_pipeline.tracking.spin import best_spin, symmetry_axis
 
 TRACKED, LOST, REINIT = "tracked", "lost", "reinit"
