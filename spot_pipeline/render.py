@@ -93,16 +93,17 @@ class MeshRenderer:
         B = len(X_CO)
         Ks = np.broadcast_to(np.asarray(K, np.float64), (B, 3, 3))
         if np.allclose(Ks, Ks[0]):
-            dirs_C = np.broadcast_to(pixel_rays(Ks[0], size), (B, size[1], size[0], 3))
+            dirs_C = pixel_rays(Ks[0], size).reshape(1, -1, 3)  # (1, H·W, 3), shared by every pose
         else:
-            dirs_C = np.stack([pixel_rays(k, size) for k in Ks])
+            dirs_C = np.stack([pixel_rays(k, size) for k in Ks]).reshape(B, -1, 3)
         R_CO, t_CO = X_CO[:, :3, :3], X_CO[:, :3, 3]
         # A ray d_C in the camera is R_OC · d_C in the mesh frame (row vectors: d_C · R_CO).
-        dirs_O = np.einsum("bhwi,bij->bhwj", dirs_C, R_CO)
-        origin_O = -np.einsum("bji,bj->bi", R_CO, t_CO)  # camera centre in O: −R_COᵀ t_CO
-        rays = np.empty((B, size[1], size[0], 6), np.float32)
-        rays[..., :3] = origin_O[:, None, None, :]
+        dirs_O = np.matmul(dirs_C, R_CO)  # (B, H·W, 3); matmul, as einsum is many times slower here
+        origin_O = -np.matmul(R_CO.transpose(0, 2, 1), t_CO[..., None])[..., 0]  # −R_COᵀ t_CO
+        rays = np.empty((B, size[1] * size[0], 6), np.float32)
+        rays[..., :3] = origin_O[:, None, :]
         rays[..., 3:] = dirs_O
+        rays = rays.reshape(B, size[1], size[0], 6)
         hits = self.scene.cast_rays(o3d.core.Tensor(rays))
         t_hit = hits["t_hit"].numpy()
         seen = np.isfinite(t_hit)
@@ -115,5 +116,6 @@ class MeshRenderer:
             uv = hits["primitive_uvs"].numpy()
             corners = self.vertex_colours[self.faces[face]]  # (B, H, W, 3 corners, 3)
             weights = np.stack([1 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=-1)
-            out.colour = np.where(seen[..., None], np.einsum("...k,...kc->...c", weights, corners), 0.0)
+            blended = np.matmul(weights[..., None, :], corners)[..., 0, :]
+            out.colour = np.where(seen[..., None], blended, 0.0)
         return out

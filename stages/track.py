@@ -17,7 +17,7 @@ from spot_pipeline import progress, viz
 from spot_pipeline.camera import backproject
 from spot_pipeline.capture import Capture
 from spot_pipeline.errors import InputError
-from spot_pipeline.geometry import pose_to_quat
+from spot_pipeline.geometry import invert, pose_to_quat
 from spot_pipeline.segment.detect import redetect
 from spot_pipeline.segment.match import ObjectTemplate
 from spot_pipeline.tracking.baselines import IcpTracker, PointTracker
@@ -43,7 +43,7 @@ class Params:
     method: str = "render-compare"  # render-compare | icp | point-tracking
     lose: float = 0.5  # render-and-compare confidence below which an object is lost
     recover: float = 0.7  # confidence needed to take a lost object back
-    viewpoints: int = 2  # icosphere subdivisions of the registration (1: 42 views, 2: 162)
+    viewpoints: int = 1  # icosphere subdivisions of the registration (1: 42 views, 2: 162)
     in_plane: int = 12
     log_every: int = 2  # every n-th frame's overlay goes to Rerun
 
@@ -97,10 +97,13 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     rows, masks, seconds = [], {role: [] for role in objects}, dict.fromkeys(objects, 0.0)
     statuses = {role: None for role in objects}
     templates: dict[str, ObjectTemplate] = {}
+    previous: dict = {}
     for frame in progress.track(capture.frames(), total=len(capture), unit="frames"):
         obs = Observation(frame.depth, frame.K, frame.rgb)
         steps = {}
         for role, tracker in trackers.items():
+            if params.method == "render-compare":
+                obs.occluder = _occluder(objects, role, steps, previous, frame)
 
             def find(role=role, frame=frame):
                 if role not in templates:
@@ -115,6 +118,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
             rows.append(_row(frame, role, objects[role].name, step))
             masks[role].append(np.packbits(step.rendered > 0, axis=-1))
         _log(rec, frame, objects, steps, statuses, params.log_every)
+        previous = steps
     _write(out_dir, rows, masks, objects, capture)
     for role in objects:
         statuses_role = [r["status"] for r in rows if r["role"] == role]
@@ -126,6 +130,29 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
             mean_confidence=round(float(np.mean([r["confidence"] for r in rows if r["role"] == role])), 4),
         )
     (out_dir / "track.json").write_text(json.dumps(report, indent=2))
+
+
+def _occluder(objects: dict, role: str, steps: dict, previous: dict, frame) -> np.ndarray | None:
+    """Rendered depth (H, W) of the other objects where they are tracked, at this frame's pose when it is
+    known already and at the last one otherwise, so each object knows what hides it (0 = nothing)."""
+    depth = None
+    for other, obj in objects.items():
+        if other == role:
+            continue
+        if other in steps:
+            rendered = steps[other].rendered if steps[other].status != LOST else None
+        elif other in previous and previous[other].status != LOST:
+            X_CO = invert(frame.X_WC) @ previous[other].X_WO
+            rendered = obj.render_in_image(frame.K, X_CO, (frame.depth.shape[1], frame.depth.shape[0]))
+        else:
+            rendered = None
+        if rendered is not None:
+            depth = (
+                rendered
+                if depth is None
+                else np.where((depth == 0) | ((rendered > 0) & (rendered < depth)), rendered, depth)
+            )
+    return depth
 
 
 def _check_units(obj: TrackedObject, frame, mask: np.ndarray, where: Path) -> None:

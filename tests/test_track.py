@@ -19,7 +19,9 @@ from spot_pipeline.metrics import add, add_s, auc, mask_iou
 from spot_pipeline.render import MeshRenderer, crop_intrinsics
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import register
+from spot_pipeline.tracking.score import confidence
 from stages.track import POSE_COLUMNS, load_masks
 
 INSTANCE = {"source": 2, "target": 3}
@@ -184,3 +186,26 @@ def test_batched_and_cropped_renders_agree():
     crop = renderer.render(crop_intrinsics(K, (40, 30, 120, 90), (80, 60)), poses[:1], (80, 60)).depth[0]
     np.testing.assert_allclose(crop, batch[0][30:90, 40:120], atol=1e-5)
     assert (batch[0] > 0).sum() > 500
+
+
+def test_a_tracked_object_in_front_hides_instead_of_misleading():
+    """Another tracked object 1 cm in front (a vase around a plant's pot) is occlusion, not misfit."""
+    obj = TrackedObject("box", trimesh.creation.box((0.08, 0.08, 0.08)))
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    X_CO = make_pose(cv2.Rodrigues(np.array([0.4, 0.3, 0.0]))[0], [0.0, 0.0, 0.5])
+    depth = obj.render_in_image(K, X_CO, (160, 120))
+    wall = np.where(depth > 0, depth - 0.01, 0.0).astype(np.float32)
+    wall[:, 80:] = 0.0  # the wall hides the left half of the box
+    observed = np.where(wall > 0, wall, depth).astype(np.float32)
+    blind = Observation(observed, K)
+    aware = Observation(observed, K, occluder=wall)
+    fit_blind, visible_blind, _ = confidence(blind, obj, X_CO)
+    fit_aware, visible_aware, _ = confidence(aware, obj, X_CO)
+    assert fit_aware > 0.95 and visible_aware < 0.65  # only the unhidden half is judged, and it fits
+    assert fit_blind < 0.75 and visible_blind > 0.95
+    start = make_pose(cv2.Rodrigues(np.array([0.4, 0.35, 0.05]))[0], [0.006, -0.004, 0.505])
+    error = {
+        o is aware: add(refine(o, obj, start).X_CO[None], X_CO[None], obj.samples_O)[0]
+        for o in (blind, aware)
+    }
+    assert error[True] < 0.003 and error[False] > 0.005  # the blind refinement is pulled onto the wall

@@ -20,6 +20,7 @@ class Observation:
     K: np.ndarray  # (3, 3)
     rgb: np.ndarray | None = None  # (H, W, 3) uint8
     mask: np.ndarray | None = None  # (H, W) bool: the object's 2-D mask, when one is known
+    occluder: np.ndarray | None = None  # (H, W) float32 rendered z-depth of the other tracked objects
 
     def __post_init__(self) -> None:
         h, w = self.depth.shape
@@ -28,6 +29,24 @@ class Observation:
             np.float32
         )  # (H, W, 3)
         self.valid = self.depth > 0
+
+    def behind_others(self, points_C: np.ndarray) -> np.ndarray:
+        """(M,) bool: which camera-frame points (M, 3) another tracked object, rendered nearer, hides."""
+        if self.occluder is None:
+            return np.zeros(len(points_C), bool)
+        w, h = self.size
+        z = np.maximum(points_C[:, 2], 1e-6)
+        u = np.clip(np.rint(points_C[:, 0] / z * self.K[0, 0] + self.K[0, 2]), 0, w - 1).astype(np.int64)
+        v = np.clip(np.rint(points_C[:, 1] / z * self.K[1, 1] + self.K[1, 2]), 0, h - 1).astype(np.int64)
+        return hidden_by(self.occluder[v, u], points_C[:, 2])
+
+
+KNOWN_OCCLUSION_M = 0.005  # a tracked object rendered this far in front of a model point hides it
+
+
+def hidden_by(occluder_depth: np.ndarray, model_depth: np.ndarray) -> np.ndarray:
+    """Where another object's rendered depth lies in front of the model's (same shapes; 0 = none)."""
+    return (occluder_depth > 0) & (occluder_depth < model_depth - KNOWN_OCCLUSION_M)
 
 
 class TrackedObject:

@@ -28,6 +28,8 @@ class RefineConfig:
     colour_scale: float = 0.08  # chromaticity difference at which a correspondence's weight falls to 1/e
     min_scale_m: float = 0.004  # floor of the Tukey scale
     damping: float = 0.02  # Tikhonov weight, relative to the data term, on rotation and translation
+    converged_rad: float = 5e-4  # a step smaller than this in rotation and converged_m in translation ends it
+    converged_m: float = 1e-4
 
 
 def _neighbour_offsets(radius: int) -> np.ndarray:
@@ -234,7 +236,8 @@ def refine(
             if found.sum() < 12:
                 break
             along = targets[:, 2] - points_C[:, 2]  # < 0: observed in front of the model
-            occluded = along < -config.occlusion_m
+            hidden = obs.behind_others(points_C)  # behind another tracked object (a plant in its vase)
+            occluded = (along < -config.occlusion_m) | hidden
             use = found & ~occluded
             if use.sum() < 12:
                 break
@@ -260,7 +263,7 @@ def refine(
                     config.occlusion_m,
                     int(config.silhouette_px),
                 )
-                edge_has &= view.edge & ~has
+                edge_has &= view.edge & ~has & ~hidden
                 pulled[edge_has], has = edge_pulled[edge_has], has | edge_has
                 if has.any():
                     offset = pulled[has] - points_C[has]
@@ -275,6 +278,9 @@ def refine(
             X = apply_step(X, delta, obj.centre_O)
             inliers, count = int((weights > 0).sum()), len(points_O)
             spread = float(np.sqrt(np.average(residual**2, weights=weights + 1e-12)))
-            if np.linalg.norm(delta[:3]) < 2e-4 and np.linalg.norm(delta[3:]) < 5e-5:
-                break
+            if (
+                np.linalg.norm(delta[:3]) < config.converged_rad
+                and np.linalg.norm(delta[3:]) < config.converged_m
+            ):
+                return RefineResult(X, inliers, count, spread)  # converged: no need to render again
     return RefineResult(X, inliers, count, spread)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from spot_pipeline.render import crop_intrinsics
-from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.model import Observation, TrackedObject, hidden_by
 
 OCCLUSION_M = 0.02  # observed this far in front of the model: something else is in front (a hand)
 INLIER_M = 0.012  # observed within this of the model: the model explains the pixel
@@ -41,15 +41,19 @@ def compare(
     colour_r=None,
     rgb_o=None,
     mask_o=None,
+    occluder_o=None,
     inlier_m: float = INLIER_M,
     occlusion_m: float = OCCLUSION_M,
 ) -> Comparison:
-    """Compare renders (B, H, W) with an observation (H, W) sampled on the same pixels."""
+    """Compare renders (B, H, W) with an observation (H, W) sampled on the same pixels; occluder_o (H, W)
+    is the rendered depth of the other tracked objects, whose nearer pixels count as hiding the model."""
     rendered = depth_r > 0  # (B, H, W)
     valid = depth_o > 0
     diff = depth_o[None] - depth_r
     measured = rendered & valid[None]
     occluded = measured & (diff < -occlusion_m)
+    if occluder_o is not None:
+        occluded |= measured & hidden_by(occluder_o[None], depth_r)
     seen = measured & ~occluded
     n_rendered = rendered.sum(axis=(1, 2))
     n_seen = seen.sum(axis=(1, 2))
@@ -96,12 +100,13 @@ def score_poses(
     depth_o = sample_crop(obs.depth, box, cells)
     mask_o = None if obs.mask is None else sample_crop(obs.mask, box, cells).astype(bool)
     rgb_o = None if obs.rgb is None or not use_colour else sample_crop(obs.rgb, box, cells).astype(np.float32)
+    occluder_o = None if obs.occluder is None else sample_crop(obs.occluder, box, cells)
     parts = []
     for start in range(0, len(X_CO), chunk):
         r = obj.renderer.render(
             K_crop, X_CO[start : start + chunk], (cells, cells), colours=rgb_o is not None
         )
-        parts.append(compare(r.depth, depth_o, r.colour, rgb_o, mask_o))
+        parts.append(compare(r.depth, depth_o, r.colour, rgb_o, mask_o, occluder_o))
     return Comparison(
         *(np.concatenate([getattr(p, f) for p in parts]) for f in Comparison.__dataclass_fields__)
     )
@@ -112,5 +117,5 @@ def confidence(obs: Observation, obj: TrackedObject, X_CO: np.ndarray) -> tuple[
     depth_r = obj.render_in_image(obs.K, X_CO, obs.size)
     if not (depth_r > 0).any():
         return 0.0, 0.0, depth_r
-    c = compare(depth_r[None], obs.depth)
+    c = compare(depth_r[None], obs.depth, occluder_o=obs.occluder)
     return float(c.depth_fit[0]), float(c.visible[0]), depth_r

@@ -25,7 +25,9 @@ class TrackConfig:
     """Per-frame refinement and the two thresholds on the render-and-compare confidence."""
 
     refine: RefineConfig = field(
-        default_factory=lambda: RefineConfig(renders=3, iterations=3, window_px=(8, 6, 4, 3, 2, 2, 1))
+        default_factory=lambda: RefineConfig(
+            renders=2, iterations=3, window_px=(8, 6, 4, 2, 1, 1), max_points=250
+        )
     )
     lose: float = 0.5  # confidence below this: the object is lost
     recover: float = 0.7  # confidence needed to take it back
@@ -92,6 +94,7 @@ class ObjectTracker:
         self.last_seen = self.history[-1]
         self.frames = 0
         self.perturbations = _perturbations()
+        self.hidden = False  # whether the last pose judged lay mostly behind something nearer
 
     def _predict(self) -> np.ndarray:
         if len(self.history) < 2 or self.status == LOST:
@@ -108,6 +111,7 @@ class ObjectTracker:
     def _judge(self, obs: Observation, X_CO: np.ndarray) -> tuple[float, bool, np.ndarray]:
         """(confidence, whether enough of the object is in view and unhidden to judge, rendered depth)."""
         fit, visible, rendered = confidence(obs, self.obj, X_CO)
+        self.hidden = visible < self.config.min_visible and int((rendered > 0).sum()) >= 20
         judged = visible >= self.config.min_visible and int((rendered > 0).sum()) >= 20
         return fit, judged, rendered
 
@@ -208,7 +212,14 @@ class ObjectTracker:
             else:
                 self.lost_frames += 1
             found = None
-            if self.lost_frames >= self.next_search and self.obj.in_view(obs.K, X_CO_pred, obs.size):
+            # Behind something nearer (a plate in the oven, a plant in its vase) the object cannot be found:
+            # searching there costs much and gains nothing, so it is done only now and then.
+            hidden_now = self.hidden and (self.lost_frames == 0 or self.lost_frames % config.search_every_max)
+            if (
+                self.lost_frames >= self.next_search
+                and not hidden_now
+                and self.obj.in_view(obs.K, X_CO_pred, obs.size)
+            ):
                 found = self._search(obs, X_CO_pred, redetect, X_CW)
                 if found is None:  # searching costs; an object that stays hidden is looked for less often
                     self.next_search = self.lost_frames + self.wait
