@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import traceback
 from pathlib import Path
@@ -14,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from spot_pipeline import runner
+from spot_pipeline.cache import OUTPUT_DIR as ENTRY_OUTPUT
 from spot_pipeline.camera import parse_size
 from spot_pipeline.dag import load_pipeline
 from spot_pipeline.errors import InputError, StageError
@@ -77,6 +79,35 @@ def run(
         _report(o.error)
     if failures:
         raise typer.Exit(2 if all(isinstance(o.error, InputError) for o in failures) else 1)
+
+
+@app.command()
+def export(
+    folder: Path = FolderArg,
+    out: Path = typer.Option(..., "--out", help="Folder to write the dataset to."),
+    format_: str = typer.Option("native", "--format", help="native, or lerobot (LeRobot v3.0, as well)."),
+    keyframes_only: bool = typer.Option(False, "--keyframes-only", help="Only the keyframes."),
+    cache: Path | None = CacheOpt,
+    set_: list[str] = typer.Option(None, "--set", help="Override a parameter: STAGE.PARAM=VALUE."),
+) -> None:
+    """Run the pipeline up to the export (what is cached is reused) and copy the dataset to OUT."""
+    overrides = parse_set_options(set_ or [])
+    overrides.setdefault("export", {}).update(format=format_, keyframes_only=keyframes_only)
+    plan = runner.make_plan(folder, cache, overrides, "export", _stage_modules())
+    outcomes = runner.run_plan(plan, make_executor("serial"), [], console)
+    failures = [o for o in outcomes if o.status == "failed"]
+    for o in failures:
+        _report(o.error)
+    if failures:
+        raise typer.Exit(2 if all(isinstance(o.error, InputError) for o in failures) else 1)
+    node = plan.node("export", "dataset")
+    source = plan.cache.entry_dir("export", node.key) / ENTRY_OUTPUT / "dataset"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(source, out)
+    meta = json.loads((out / "dataset.json").read_text())
+    console.print(f"{meta['episodes']} episodes, {meta['frames_total']} frames → {out}", soft_wrap=True)
 
 
 def _report(error: BaseException | None) -> None:
@@ -222,7 +253,7 @@ def _numbers(text: str | None, option: str, count: int) -> tuple[float, ...] | N
     return values
 
 
-BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track")
+BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track", "export")
 
 
 @app.command()
@@ -253,11 +284,17 @@ def bench(
         from spot_pipeline.bench.segment import bench_segment
 
         result = bench_segment()
-    else:
+    elif name == "track":
         from spot_pipeline.bench.track import bench_track, table
 
         result = bench_track()
         Console(stderr=True).print(table(result))
+    else:
+        from spot_pipeline.bench.export import bench_export
+        from spot_pipeline.bench.export import table as export_table
+
+        result = bench_export()
+        Console(stderr=True).print(export_table(result))
     text = json.dumps(result, indent=2)
     if out is not None:
         out.write_text(text + "\n")

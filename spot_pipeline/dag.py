@@ -18,7 +18,15 @@ from spot_pipeline.stage import Stage, load_stage
 
 # The pipeline, in dependency order: the one place that lists the stages. A stage that is
 # not built yet is absent here rather than a stub (see DESIGN.md section 1 for the full DAG).
-PIPELINE: tuple[str, ...] = ("stages.ingest", "stages.reconstruct", "stages.segment", "stages.track")
+PIPELINE: tuple[str, ...] = (
+    "stages.ingest",
+    "stages.reconstruct",
+    "stages.segment",
+    "stages.track",
+    "stages.canonicalize",
+    "stages.keyframe",
+    "stages.export",
+)
 
 
 def load_pipeline(modules: Sequence[str | ModuleType] | None = None) -> list[Stage]:

@@ -100,7 +100,11 @@ class NodeStatus:
 
 def _artifact(cache: Cache, node: Node) -> Artifact:
     return Artifact(
-        node.stage.name, node.subject, node.key, cache.entry_dir(node.stage.name, node.key) / OUTPUT_DIR
+        node.stage.name,
+        node.subject,
+        node.key,
+        cache.entry_dir(node.stage.name, node.key) / OUTPUT_DIR,
+        raw=node.payload.get("raw", {}),
     )
 
 

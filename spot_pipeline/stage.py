@@ -27,6 +27,7 @@ class Artifact:
     subject: str
     key: str
     path: Path
+    raw: Mapping[str, str] = field(default_factory=dict)  # content hash of each raw input file or folder
 
     def file(self, name: str) -> Path:
         """Path of an output file inside the artifact."""

@@ -26,6 +26,7 @@ class ObjectModel:
     mesh: trimesh.Trimesh
     points: dict[str, np.ndarray] = field(default_factory=dict)
     dims: dict[str, float] = field(default_factory=dict)
+    symmetric_about_z: bool = False  # the shape is a solid of revolution about its z axis
 
 
 def _cylinder(radius: float, z0: float, z1: float, sections: int = SECTIONS) -> trimesh.Trimesh:
@@ -104,7 +105,11 @@ def coaster() -> ObjectModel:
         )
 
     return ObjectModel(
-        "coaster", _finish(disc, colour), points={"top": np.array([0, 0, h])}, dims={"radius": r, "height": h}
+        "coaster",
+        _finish(disc, colour),
+        points={"top": np.array([0, 0, h])},
+        dims={"radius": r, "height": h},
+        symmetric_about_z=True,
     )
 
 
@@ -158,6 +163,7 @@ def vase(clearance: float = 0.004) -> ObjectModel:
         _finish(body, colour),
         points={"opening": np.array([0, 0, h]), "floor": np.array([0, 0, floor])},
         dims={"inner_radius": inner, "height": h, "floor": floor, "clearance": clearance},
+        symmetric_about_z=True,
     )
 
 
@@ -202,6 +208,7 @@ def plate() -> ObjectModel:
         _finish(body, colour),
         points={"rim": np.array([-r, 0, 0.014])},
         dims={"radius": r, "height": 0.016},
+        symmetric_about_z=True,
     )
 
 

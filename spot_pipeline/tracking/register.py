@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from spot_pipeline.render import crop_intrinsics, square_box
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import RefineConfig, refine
-from spot_pipeline.tracking.score import Comparison, sample_crop, score_poses
+from spot_pipeline.tracking.score import Comparison, inside_crop, sample_crop, score_poses
 from spot_pipeline.tracking.spin import best_spin, symmetry_axis
 
 
@@ -25,6 +25,7 @@ class RegisterConfig:
     cells: int = 40  # render resolution of the hypothesis scoring
     refine_best: int = 6
     distinct_m: float = 0.004  # two hypotheses whose renders differ by less than this are one
+    polish_deg: tuple[float, ...] = (12.0, 6.0)  # the best are turned by these about each camera axis
     refine: RefineConfig = field(
         default_factory=lambda: RefineConfig(renders=3, iterations=5, window_px=(6, 4, 3, 2, 2, 1))
     )
@@ -75,7 +76,8 @@ def _recentre(obs: Observation, obj: TrackedObject, X: np.ndarray, box, cells: i
     mask_o = sample_crop(obs.mask, box, cells).astype(bool) & (depth_o > 0)
     v, u = np.nonzero(mask_o)
     target_uv, target_z = np.array([u.mean(), v.mean()]), float(np.median(depth_o[mask_o]))
-    depth_r = obj.renderer.render(K_crop, X, (cells, cells)).depth
+    # Only what falls inside the image is compared with the mask (an object may cross the border).
+    depth_r = obj.renderer.render(K_crop, X, (cells, cells)).depth * inside_crop(obs, box, cells)[None]
     out = X.copy()
     for i, d in enumerate(depth_r):
         vv, uu = np.nonzero(d > 0)
@@ -114,6 +116,28 @@ def _distinct(
     return candidates[kept]
 
 
+def _polish(
+    obs: Observation, obj: TrackedObject, X: np.ndarray, box, cells: int, steps_deg: tuple[float, ...]
+) -> np.ndarray:
+    """Each pose (N, 4, 4) replaced by the best-scoring of itself and its turns by ±step about the
+    camera axes through the object's centre, step by step."""
+    for step in steps_deg:
+        turns = [np.eye(3)] + [
+            Rotation.from_rotvec(axis * sign * np.radians(step)).as_matrix()
+            for axis in np.eye(3)
+            for sign in (-1.0, 1.0)
+        ]
+        centre_C = X[:, :3, :3] @ obj.centre_O + X[:, :3, 3]  # (N, 3)
+        candidates = np.tile(X[:, None], (1, len(turns), 1, 1))  # (N, T, 4, 4)
+        for k, turn in enumerate(turns):
+            candidates[:, k, :3, :3] = turn @ X[:, :3, :3]
+            candidates[:, k, :3, 3] = centre_C - candidates[:, k, :3, :3] @ obj.centre_O
+        flat = _recentre(obs, obj, candidates.reshape(-1, 4, 4), box, cells)
+        value = score_poses(obs, obj, flat, box, cells).value.reshape(len(X), len(turns))
+        X = flat.reshape(len(X), len(turns), 4, 4)[np.arange(len(X)), np.argmax(value, axis=1)]
+    return X
+
+
 def _masked(obs: Observation) -> Observation:
     """The observation restricted to the (slightly grown) mask, so refinement cannot slide off the object."""
     grown = cv2.dilate(obs.mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
@@ -147,6 +171,9 @@ def register(
         X = np.concatenate([X, np.asarray(extra).reshape(-1, 4, 4)])
     scores = score_poses(obs, obj, X, box, config.cells)
     best = _distinct(obj, obs, X, np.argsort(-scores.value), box, config.refine_best, config.distinct_m)
+    # The grid is coarse (up to ~25° from any pose) and refinement converges from ~10°: a local search
+    # around each of the best first brings them into its reach.
+    X, best = _polish(obs, obj, X[best], box, config.cells, config.polish_deg), np.arange(len(best))
     masked = _masked(obs)
     refined = np.array([refine(masked, obj, X[i], config.refine).X_CO for i in best])
     rescored = score_poses(obs, obj, refined, box, 64)

@@ -42,11 +42,13 @@ def compare(
     rgb_o=None,
     mask_o=None,
     occluder_o=None,
+    inside_o=None,
     inlier_m: float = INLIER_M,
     occlusion_m: float = OCCLUSION_M,
 ) -> Comparison:
     """Compare renders (B, H, W) with an observation (H, W) sampled on the same pixels; occluder_o (H, W)
-    is the rendered depth of the other tracked objects, whose nearer pixels count as hiding the model."""
+    is the rendered depth of the other tracked objects, whose nearer pixels count as hiding the model;
+    inside_o (H, W) says which pixels lie inside the image."""
     rendered = depth_r > 0  # (B, H, W)
     valid = depth_o > 0
     diff = depth_o[None] - depth_r
@@ -61,8 +63,10 @@ def compare(
     depth_fit = np.where(n_seen > 0, 1.0 - cost / np.maximum(n_seen, 1), 0.0)
     visible = n_seen / np.maximum(measured.sum(axis=(1, 2)), 1)
     if mask_o is not None:
-        union = (rendered | mask_o[None]).sum(axis=(1, 2))
-        silhouette = (rendered & mask_o[None]).sum(axis=(1, 2)) / np.maximum(union, 1)
+        # Off the image nothing was observed: a render reaching past the border is not wrong there.
+        framed = rendered if inside_o is None else rendered & inside_o[None]
+        union = (framed | mask_o[None]).sum(axis=(1, 2))
+        silhouette = (framed & mask_o[None]).sum(axis=(1, 2)) / np.maximum(union, 1)
     else:
         silhouette = np.ones(len(depth_r))
     if colour_r is not None and rgb_o is not None:
@@ -86,6 +90,11 @@ def sample_crop(image: np.ndarray, box: tuple[float, float, float, float], cells
     return np.where(off[..., None] if out.ndim == 3 else off, 0, out)
 
 
+def inside_crop(obs: Observation, box: tuple[float, float, float, float], cells: int) -> np.ndarray:
+    """(cells, cells) bool: which samples of a crop grid over box fall inside the image."""
+    return sample_crop(np.ones(obs.depth.shape, bool), box, cells).astype(bool)
+
+
 def score_poses(
     obs: Observation,
     obj: TrackedObject,
@@ -101,12 +110,13 @@ def score_poses(
     mask_o = None if obs.mask is None else sample_crop(obs.mask, box, cells).astype(bool)
     rgb_o = None if obs.rgb is None or not use_colour else sample_crop(obs.rgb, box, cells).astype(np.float32)
     occluder_o = None if obs.occluder is None else sample_crop(obs.occluder, box, cells)
+    inside_o = inside_crop(obs, box, cells)
     parts = []
     for start in range(0, len(X_CO), chunk):
         r = obj.renderer.render(
             K_crop, X_CO[start : start + chunk], (cells, cells), colours=rgb_o is not None
         )
-        parts.append(compare(r.depth, depth_o, r.colour, rgb_o, mask_o, occluder_o))
+        parts.append(compare(r.depth, depth_o, r.colour, rgb_o, mask_o, occluder_o, inside_o))
     return Comparison(
         *(np.concatenate([getattr(p, f) for p in parts]) for f in Comparison.__dataclass_fields__)
     )

@@ -1,0 +1,1 @@
+"""From tracks to trajectories: cleaning, the target frame, the manipulation segment, keyframes."""

@@ -1,0 +1,68 @@
+"""The target frame: a robust target pose (averaged while it stands still) and the source in it."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from spot_pipeline.geometry import invert, rotation_distance
+
+
+def average_pose(X: np.ndarray) -> np.ndarray:
+    """The mean of poses (N, 4, 4): mean translation, chordal L2 mean rotation."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_matrix(X[:, :3, :3]).mean().as_matrix()
+    out[:3, 3] = X[:, :3, 3].mean(axis=0)
+    return out
+
+
+def static_runs(
+    X: np.ndarray, good: np.ndarray, tol_m: float, tol_rad: float, min_frames: int
+) -> list[tuple[int, int]]:
+    """Runs [start, end) of at least min_frames in which the good poses (N, 4, 4) stay within tol of the
+    run's own average: where an object stands still."""
+    runs, start, n = [], 0, len(X)
+    while start < n:
+        end = start + 1
+        while end < n:
+            inside = np.arange(start, end + 1)[good[start : end + 1]]
+            if len(inside) == 0:
+                end += 1
+                continue
+            mean = average_pose(X[inside])
+            far_m = np.linalg.norm(X[inside, :3, 3] - mean[:3, 3], axis=1).max()
+            far_rad = rotation_distance(X[inside, :3, :3], mean[:3, :3]).max()
+            if far_m > tol_m or far_rad > tol_rad:
+                break
+            end += 1
+        if end - start >= min_frames and good[start:end].sum() >= min_frames // 2:
+            runs.append((start, end))
+            start = end
+        else:
+            start += 1
+    return runs
+
+
+def robust_target(
+    X_WT: np.ndarray, good: np.ndarray, tol_m: float, tol_rad: float, min_frames: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The target pose per frame (N, 4, 4) to express the source in, and which frames it moves in (N,):
+    while it stands still, the average over those frames (tracking noise does not shake the frame);
+    where it moves, the per-frame pose."""
+    out = X_WT.copy()
+    moving = np.ones(len(X_WT), bool)
+    for start, end in static_runs(X_WT, good, tol_m, tol_rad, min_frames):
+        inside = np.arange(start, end)[good[start:end]]
+        out[start:end] = average_pose(X_WT[inside])
+        moving[start:end] = False
+    return out, moving
+
+
+def source_in_target(X_WT: np.ndarray, X_WS: np.ndarray) -> np.ndarray:
+    """X_TS = X_WT⁻¹ · X_WS per frame (N, 4, 4)."""
+    return invert(X_WT) @ X_WS
+
+
+def tilt(X_TS: np.ndarray) -> np.ndarray:
+    """Angle (N,) radians between the source's z axis and the target's: how far it leans."""
+    return np.arccos(np.clip(X_TS[:, 2, 2], -1.0, 1.0))

@@ -1,0 +1,132 @@
+"""Trajectory library: outlier rejection, SE(3) smoothing, the target frame, the manipulation segment
+and keyframes, on trajectories whose answers are known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from spot_pipeline.geometry import invert, make_pose, rotation_distance
+from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
+from spot_pipeline.trajectory.canonical import robust_target
+from spot_pipeline.trajectory.filters import bridge, reject_outliers, savgol_se3, speeds
+from spot_pipeline.trajectory.keyframes import KeyframeConfig, end_state, keyframes
+from spot_pipeline.trajectory.segments import find_segments
+
+FPS = 30.0
+
+
+def _path(positions: np.ndarray, angles: np.ndarray | None = None) -> np.ndarray:
+    """Poses (N, 4, 4) at positions (N, 3), turned about z by angles (N,)."""
+    angles = np.zeros(len(positions)) if angles is None else angles
+    return np.stack(
+        [
+            make_pose(Rotation.from_rotvec([0, 0, a]).as_matrix(), p)
+            for p, a in zip(positions, angles, strict=True)
+        ]
+    )
+
+
+def _noisy(X: np.ndarray, rng, metres: float = 0.0015, degrees: float = 0.5) -> np.ndarray:
+    out = X.copy()
+    out[:, :3, 3] += rng.normal(0, metres, (len(X), 3))
+    out[:, :3, :3] = (
+        out[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, np.radians(degrees), (len(X), 3))).as_matrix()
+    )
+    return out
+
+
+def test_spikes_are_rejected_bridged_and_the_rest_smoothed():
+    rng = np.random.default_rng(0)
+    s = np.linspace(0, 1, 120)
+    truth = _path(np.stack([0.3 * s, 0.1 * s**2, 0.02 * np.sin(3 * s)], 1), 1.5 * s)
+    observed = _noisy(truth, rng)
+    observed[40, :3, 3] += [0.08, 0, 0]  # a jump no hand makes
+    observed[70, :3, :3] = observed[70, :3, :3] @ Rotation.from_rotvec([0, 0.9, 0]).as_matrix()
+    confidence = np.ones(120)
+    confidence[90:94] = 0.1  # lost for a moment
+    good = reject_outliers(observed, confidence, np.ones(120, bool), 0.5, 0.03, np.radians(15))
+    assert set(np.nonzero(~good)[0]) == {40, 70, 90, 91, 92, 93}
+    smoothed = savgol_se3(bridge(observed, good), 9, 2)
+    raw_mm = np.linalg.norm(observed[good, :3, 3] - truth[good, :3, 3], axis=1).mean() * 1000
+    smooth_mm = np.linalg.norm(smoothed[:, :3, 3] - truth[:, :3, 3], axis=1) * 1000
+    assert np.percentile(smooth_mm, 95) < 2.5 and smooth_mm.mean() < 0.6 * raw_mm, (smooth_mm, raw_mm)
+    smooth_deg = np.degrees(rotation_distance(smoothed[:, :3, :3], truth[:, :3, :3]))
+    assert smooth_deg.max() < 1.0
+    # Smoothing leaves a smooth path where it is (a quadratic fit reproduces a quadratic exactly).
+    quadratic = _path(np.stack([0.2 * s**2, 0 * s, 0 * s], 1), 0.4 * s)
+    assert np.abs(savgol_se3(quadratic)[:, :3, 3] - quadratic[:, :3, 3]).max() < 1e-9
+
+
+def test_a_still_target_is_averaged_and_a_moved_one_followed():
+    rng = np.random.default_rng(1)
+    positions = np.zeros((150, 3))
+    positions[60:80, 0] = np.linspace(0, 0.2, 20)  # pushed 20 cm in 20 frames
+    positions[80:] = [0.2, 0, 0]
+    truth = _path(positions)
+    used, moving = robust_target(_noisy(truth, rng), np.ones(150, bool), 0.015, np.radians(5), 15)
+    error_mm = np.linalg.norm(used[:, :3, 3] - truth[:, :3, 3], axis=1) * 1000
+    assert error_mm[:55].max() < 0.6 and error_mm[85:].max() < 0.6  # averaged: far below the 1.5 mm noise
+    assert moving[62:78].all() and not moving[:55].any() and not moving[85:].any()
+
+
+def test_keyframes_follow_the_distance_and_stop_rules():
+    # +x at 10 cm/s for 1 s, still for 1 s, back at 10 cm/s for 0.7 s, still; then a turn of 70° at 35°/s.
+    velocity = np.r_[
+        np.full(30, 0.1), np.zeros(30), np.full(21, -0.1), np.zeros(30), np.zeros(60), np.zeros(20)
+    ]
+    x = np.r_[0.0, np.cumsum(velocity) / FPS][:-1]
+    turn = np.r_[np.zeros(111), np.radians(35.0) * np.arange(1, 61) / FPS, np.full(20, np.radians(70))]
+    X = _path(np.stack([x, 0 * x, 0 * x], 1), turn)
+    keys = keyframes(X, FPS, KeyframeConfig())
+    expected_distance = [0, 15, 30, 75]  # 5 cm, 10 cm, and back 5 cm from the keyframe at 10 cm
+    expected_turn, angle = [], np.degrees(turn)
+    for _ in range(3):  # each 20° on from the last keyframe's angle
+        start = angle[expected_turn[-1]] if expected_turn else 0.0
+        expected_turn.append(int(np.argmax(angle - start >= 20.0)))
+    assert keys[:4].tolist() == expected_distance
+    assert abs(keys[4] - 81) <= 3  # the stop after going back
+    assert keys[5:8].tolist() == expected_turn
+    assert abs(keys[-2] - 171) <= 3 and keys[-1] == len(X) - 1  # the turn stops; the last frame
+    assert len(keys) == 4 + 1 + 3 + 2
+
+
+def test_a_reversal_without_a_stop_is_a_keyframe():
+    x = np.r_[np.arange(20) * 0.2 / FPS, (20 - np.arange(20)) * 0.2 / FPS]  # 20 cm/s out and straight back
+    keys = keyframes(_path(np.stack([x, 0 * x, 0 * x], 1)), FPS, KeyframeConfig(stop_m_s=0.0))
+    assert np.min(np.abs(keys[1:-1] - 20)) <= 3
+
+
+def test_end_state_marks_the_last_keyframes():
+    labels = end_state(10, np.array([0, 3, 6, 9]), 2)
+    assert labels.tolist() == [False] * 6 + [True] * 4
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_grasp_and_release_from_noisy_tracks(task):
+    """Grasp where the source starts to move (within 3 frames) and release where it comes to rest."""
+    rng = np.random.default_rng(7)
+    spec = TASKS[task]
+    source, target = task_objects(spec)
+    for _ in range(3):
+        motion = plan_demo(spec, source, target, rng, FPS)
+        X_WT = np.repeat(motion.X_TabT[None], len(motion.times), 0)
+        X_WS_true = X_WT @ motion.X_TS
+        X_WS = savgol_se3(_noisy(X_WS_true, rng, 0.0008, 0.8))  # about the tracker's jitter
+        X_TS = savgol_se3(invert(X_WT) @ X_WS)
+        segments = find_segments(X_WS, X_TS, FPS)
+        starts = min(v[0] for v in motion.segments.values())
+        stops = max(v[1] for v in motion.segments.values())
+        assert len(segments) == 1
+        assert abs(segments[0].grasp - starts) <= 3, (segments[0].grasp, starts)
+        # A slow last approach (the plate's 8 mm drop into its slot) moves less than the settle
+        # tolerance in its last frames: the rest is found up to 8 frames (0.27 s) early.
+        assert -8 <= segments[0].release - stops <= 4, (segments[0].release, stops)
+
+
+def test_speeds_of_a_known_motion():
+    s = np.arange(60) / FPS
+    X = _path(np.stack([0.1 * s, 0 * s, 0 * s], 1), np.radians(30) * s)
+    linear, angular = speeds(X, FPS)
+    assert np.allclose(linear, 0.1, atol=1e-9) and np.allclose(np.degrees(angular), 30, atol=1e-6)
