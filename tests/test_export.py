@@ -20,7 +20,7 @@ from spot_pipeline.bench.export import score_episode
 from spot_pipeline.dataset.native import EPISODE_COLUMNS, FRAME_COLUMNS
 from spot_pipeline.synth.generate import SynthConfig, generate
 
-SMALL = dict(objects="mesh", rgb_size=(320, 240), depth_size=(160, 120), fps=10.0)
+SMALL = dict(objects="mesh", rgb_size=(320, 240), depth_size=(160, 120), fps=15.0)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_native_tables_open_in_pandas_polars_and_duckdb(exported):
     folder, _ = exported
     dataset = folder / "spot-out" / "dataset"
     meta = json.loads((dataset / "dataset.json").read_text())
-    assert meta["schema_version"] and meta["fps"] == 10.0 and meta["episodes"] == 2
+    assert meta["schema_version"] and meta["fps"] == 15.0 and meta["episodes"] == 2
     assert meta["tasks"][0]["task"] == "pour-water" and set(meta["cache_keys"]) == {"demo_000", "demo_001"}
     frames = pd.read_parquet(dataset / "frames.parquet")
     assert list(frames.columns) == list(FRAME_COLUMNS)
@@ -91,7 +91,7 @@ def test_lerobot_layout_is_v3(exported):
     }
     assert set(info) == keys and info["codebase_version"] == "v3.0"
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-    assert info["fps"] == 10 and info["total_episodes"] == 2 and info["splits"] == {"train": "0:2"}
+    assert info["fps"] == 15 and info["total_episodes"] == 2 and info["splits"] == {"train": "0:2"}
     data = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet")
     assert data.num_rows == info["total_frames"]
     for name, feature in info["features"].items():

@@ -130,3 +130,13 @@ def test_speeds_of_a_known_motion():
     X = _path(np.stack([0.1 * s, 0 * s, 0 * s], 1), np.radians(30) * s)
     linear, angular = speeds(X, FPS)
     assert np.allclose(linear, 0.1, atol=1e-9) and np.allclose(np.degrees(angular), 30, atol=1e-6)
+
+
+def test_a_turn_of_the_estimate_without_displacement_is_not_a_motion():
+    """A still target whose estimated yaw flips (a handle coming into view) keeps one pose."""
+    rng = np.random.default_rng(2)
+    yaw = np.r_[np.zeros(80), np.full(70, np.pi / 2)]
+    estimate = _noisy(_path(np.tile([0.1, 0.2, 0.0], (150, 1)), yaw), rng)
+    used, moving = robust_target(estimate, np.ones(150, bool), 0.015, np.radians(5), 15)
+    turned = np.degrees(rotation_distance(used[:, :3, :3], np.eye(3)[None]))
+    assert not moving.any() and turned.max() < 0.5  # the longer stretch (yaw 0) wins

@@ -62,19 +62,22 @@ def score_episode(folder: Path, plan, capture: str, task: str) -> dict:
     info = json.loads((folder / "gt" / capture / "info.json").read_text())
     truth = np.load(folder / "gt" / capture / "poses.npz")
     X_TS, X_WT = poses_from_columns(columns), poses_from_columns(columns, "target_w")
-    X_TS_true = truth["X_TS"]
-    # A target symmetric about its axis has no yaw to find: express the truth in the turn it was found at.
-    target = OBJECTS[info["objects"]["target"]]()
-    offset = average_pose(invert(truth["X_WO_target"]) @ X_WT)
-    if target.symmetric_about_z:
-        yaw = np.arctan2(offset[1, 0], offset[0, 0])
-        offset = np.eye(4)
-        offset[:3, :3] = Rotation.from_rotvec([0, 0, yaw]).as_matrix()
-    else:
-        offset = np.eye(4)
-    X_TS_true = invert(offset) @ X_TS_true
+    X_TS_raw_truth = truth["X_TS"]
     name = info["objects"]["source"]
     source = TrackedObject(name, trimesh.load(folder / "gt" / "meshes" / f"{name}.ply", force="mesh"))
+    target_name = info["objects"]["target"]
+    target = TrackedObject(target_name, trimesh.load(folder / "gt" / "meshes" / f"{target_name}.ply"))
+    # A target that looks the same turned about its axis (a coaster; a mug whose handle is hidden) has
+    # no yaw to find: where the turn it was found at is equivalent (ADD-S under 5 mm, or a solid of
+    # revolution), the truth is expressed in that turn, as ADD-S forgives the target itself.
+    offset = average_pose(invert(truth["X_WO_target"]) @ X_WT)
+    yaw = np.eye(4)
+    yaw[:3, :3] = Rotation.from_rotvec([0, 0, np.arctan2(offset[1, 0], offset[0, 0])]).as_matrix()
+    equivalent = (
+        OBJECTS[target_name]().symmetric_about_z
+        or add_s(yaw[None], np.eye(4)[None], target.samples_O)[0] < 0.005
+    )
+    X_TS_true = invert(yaw) @ X_TS_raw_truth if equivalent else X_TS_raw_truth
     K = np.array(info["K_depth"])
     seen = visibility(
         folder, capture, source, "source", truth["X_CO_source"], np.repeat(K[None], len(X_TS), 0)
@@ -97,6 +100,11 @@ def score_episode(folder: Path, plan, capture: str, task: str) -> dict:
         "exported_frames": int(inside.sum()),
         "adds_auc": auc(errors[inside & (seen >= MIN_VISIBLE)]),
         "adds_auc_all_frames": auc(errors[inside]),
+        "adds_auc_unaligned": auc(
+            add_s(X_TS, X_TS_raw_truth, source.samples_O)[inside & (seen >= MIN_VISIBLE)]
+        ),
+        "target_turn_deg": float(np.degrees(np.arctan2(offset[1, 0], offset[0, 0]))),
+        "target_turn_equivalent": bool(equivalent),
         "hidden_share": float((seen[inside] < MIN_VISIBLE).mean()),
         "grasp_error_frames": float(segments[0]["grasp"] - starts) if segments else float("nan"),
         "release_error_frames": float(segments[-1]["release"] - stops) if segments else float("nan"),

@@ -46,13 +46,19 @@ def static_runs(
 def robust_target(
     X_WT: np.ndarray, good: np.ndarray, tol_m: float, tol_rad: float, min_frames: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The target pose per frame (N, 4, 4) to express the source in, and which frames it moves in (N,):
-    while it stands still, the average over those frames (tracking noise does not shake the frame);
-    where it moves, the per-frame pose."""
+    """The target pose per frame (N, 4, 4) to express the source in, and which frames it moves in (N,).
+
+    While the target stays in place it keeps one pose, the average over the longest stretch in which
+    its orientation held too: a turn of the estimate without any displacement (a mug whose handle
+    came into view) is the tracker changing its mind, not the target moving. Where it moves, the
+    per-frame pose is used.
+    """
     out = X_WT.copy()
     moving = np.ones(len(X_WT), bool)
-    for start, end in static_runs(X_WT, good, tol_m, tol_rad, min_frames):
-        inside = np.arange(start, end)[good[start:end]]
+    for start, end in static_runs(X_WT, good, tol_m, np.inf, min_frames):
+        held = static_runs(X_WT[start:end], good[start:end], tol_m, tol_rad, min(min_frames, end - start))
+        a, b = max(held, key=lambda run: run[1] - run[0]) if held else (0, end - start)
+        inside = np.arange(start + a, start + b)[good[start + a : start + b]]
         out[start:end] = average_pose(X_WT[inside])
         moving[start:end] = False
     return out, moving
