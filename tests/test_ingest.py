@@ -37,7 +37,7 @@ def make_folder(root: Path, capture: Path, synth_root: Path) -> Path:
 
 
 def ingest(folder: Path, **params) -> Capture:
-    plan = runner.make_plan(folder, overrides={"ingest": params} if params else None)
+    plan = runner.make_plan(folder, overrides={"ingest": params} if params else None, until="ingest")
     outcomes = runner.run_plan(plan)
     assert all(o.status in ("computed", "cached") for o in outcomes), [o.error for o in outcomes]
     node = next(n for n in plan.nodes if n.stage.name == "ingest")

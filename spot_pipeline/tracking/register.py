@@ -173,6 +173,7 @@ def register(
     best = _distinct(obj, obs, X, np.argsort(-scores.value), box, config.refine_best, config.distinct_m)
     # The grid is coarse (up to ~25° from any pose) and refinement converges from ~10°: a local search
     # around each of the best first brings them into its reach.
+    hypotheses = len(X)
     X, best = _polish(obs, obj, X[best], box, config.cells, config.polish_deg), np.arange(len(best))
     masked = _masked(obs)
     refined = np.array([refine(masked, obj, X[i], config.refine).X_CO for i in best])
@@ -186,5 +187,5 @@ def register(
         X_final = refine(masked, obj, turned, config.final).X_CO
     final: Comparison = score_poses(obs, obj, X_final[None], box, 64)
     return Registration(
-        X_final, float(final.value[0]), float(final.depth_fit[0]), float(final.silhouette[0]), len(X)
+        X_final, float(final.value[0]), float(final.depth_fit[0]), float(final.silhouette[0]), hypotheses
     )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy.signal import savgol_coeffs
 from scipy.spatial.transform import Rotation
@@ -26,8 +28,9 @@ def neighbour_deviation(X: np.ndarray, good: np.ndarray, half: int = 3) -> tuple
     t = X[:, :3, 3]
     shift = np.where(usable[..., None], t[index] - t[:, None], np.nan)  # (N, W, 3)
     turn = np.where(usable[..., None], _relative_rotvecs(X[:, :3, :3], index), np.nan)
-    with np.errstate(all="ignore"):
-        # Nearly all-NaN rows (no good neighbour) give NaN: such frames are judged by their own flags.
+    with warnings.catch_warnings():
+        # Rows without a good neighbour give NaN (read as 0): such frames are judged by their own flags.
+        warnings.simplefilter("ignore", RuntimeWarning)
         metres = np.linalg.norm(np.nanmedian(shift, axis=1), axis=1)
         radians = np.linalg.norm(np.nanmedian(turn, axis=1), axis=1)
     return np.nan_to_num(metres), np.nan_to_num(radians)
