@@ -102,6 +102,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         obs = Observation(frame.depth, frame.K, frame.rgb)
         steps = {}
         for role, tracker in trackers.items():
+            started = time.perf_counter()  # what each object's tracking costs, its occluders included
             if params.method == "render-compare":
                 obs.occluder = _occluder(objects, role, steps, previous, frame)
 
@@ -111,7 +112,6 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
                 detection = redetect(frame.rgb, frame.depth, frame.K, templates[role])
                 return None if detection is None else detection.mask
 
-            started = time.perf_counter()
             step = tracker.step(obs, frame.X_WC, find)
             seconds[role] += time.perf_counter() - started
             steps[role] = step

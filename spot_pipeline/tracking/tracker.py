@@ -186,6 +186,14 @@ class ObjectTracker:
         config = self.config
         X_CW = invert(X_WC)
         X_CO_pred = X_CW @ self._predict()
+        if self.status == LOST and self.hidden and (self.lost_frames + 1) % config.search_every_max:
+            # Lost behind something nearer: only a look at the held pose until it may be seen again
+            # (and the usual search now and then, in case the held pose is the thing that is wrong).
+            fit, judged, rendered = self._judge(obs, X_CO_pred)
+            if self.hidden:
+                self.lost_frames += 1
+                self.frames += 1
+                return TrackStep(X_CO_pred, X_WC @ X_CO_pred, 0.0, LOST, rendered)
         X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
         fit, judged, rendered = self._judge(obs, X_CO)
         self.frames += 1
