@@ -42,11 +42,10 @@ class Params:
     target_still_m: float = 0.015  # the target counts as standing still within this of its average
     target_still_deg: float = 5.0
     target_still_frames: int = 15
-    move_m: float = 0.02  # the source has surely moved this far (or move_deg) from its rest pose
-    move_deg: float = 10.0
-    still_m_s: float = 0.03  # slower than this (and still_deg_s) it is at rest
-    still_deg_s: float = 10.0
-    min_rest_s: float = 3.0  # a rest this long ends one manipulation stage
+    move_m: float = SegmentConfig.move_m  # the source has surely moved this far (or move_deg) from rest
+    move_deg: float = SegmentConfig.move_deg
+    still_m_s: float = SegmentConfig.still_m_s  # slower than this it is at rest
+    min_rest_s: float = SegmentConfig.min_rest_s  # a rest this long ends one manipulation stage
 
 
 def run(inputs, params: Params, out_dir: Path, rec) -> None:
@@ -71,9 +70,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     X_TS_raw = source_in_target(X_WT, source.X_WO)
     X_TS = savgol_se3(source_in_target(X_WT, X_WS), params.smooth_window, params.smooth_order)
     X_WS_smooth = savgol_se3(X_WS, params.smooth_window, params.smooth_order)
-    config = SegmentConfig(
-        params.move_m, params.move_deg, params.still_m_s, params.still_deg_s, min_rest_s=params.min_rest_s
-    )
+    config = SegmentConfig(params.move_m, params.move_deg, params.still_m_s, min_rest_s=params.min_rest_s)
     segments = find_segments(X_WS_smooth, X_TS, fps, config)
     stage = np.full(len(X_TS), -1, np.int32)
     for segment in segments:

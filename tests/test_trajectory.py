@@ -105,7 +105,7 @@ def test_end_state_marks_the_last_keyframes():
 
 @pytest.mark.parametrize("task", list(TASKS))
 def test_grasp_and_release_from_noisy_tracks(task):
-    """Grasp where the source starts to move (within 3 frames) and release where it comes to rest."""
+    """Grasp where the source starts to move and release where it comes to rest, within 3 frames."""
     rng = np.random.default_rng(7)
     spec = TASKS[task]
     source, target = task_objects(spec)
@@ -120,9 +120,7 @@ def test_grasp_and_release_from_noisy_tracks(task):
         stops = max(v[1] for v in motion.segments.values())
         assert len(segments) == 1
         assert abs(segments[0].grasp - starts) <= 3, (segments[0].grasp, starts)
-        # A slow last approach (the plate's 8 mm drop into its slot) moves less than the settle
-        # tolerance in its last frames: the rest is found up to 8 frames (0.27 s) early.
-        assert -8 <= segments[0].release - stops <= 4, (segments[0].release, stops)
+        assert abs(segments[0].release - stops) <= 3, (segments[0].release, stops)
 
 
 def test_speeds_of_a_known_motion():

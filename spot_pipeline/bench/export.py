@@ -38,7 +38,7 @@ def bench_export(demos_per_task: int = 3, seed: int = 0, timed_demos: int = 8) -
             plan = runner.make_plan(folder, overrides={"export": {"format": "lerobot"}})
             _run(plan)
             rows += [score_episode(folder, plan, capture, task) for capture in _captures(plan)]
-        timing = time_cold_run(Path(tmp) / "timed", timed_demos, seed)
+        timing = time_cold_run(Path(tmp) / "timed", timed_demos, seed) if timed_demos else None
     return {"benchmark": "export", "summary": summarise(rows), "timing": timing, "rows": rows}
 
 
@@ -173,6 +173,8 @@ def table(result: dict) -> str:
             f"{r['tilt_error_max_deg']:.2f} |"
         )
     t = result["timing"]
+    if t is None:
+        return "\n".join(lines)
     shares = ", ".join(f"{k} {100 * v:.0f}%" for k, v in t["stage_share"].items())
     lines.append(f"\ncold `run` of {t['demos']} {t['task']} demos: {t['wall_s']} s ({shares})")
     return "\n".join(lines)

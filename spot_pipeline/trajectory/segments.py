@@ -20,12 +20,13 @@ class SegmentConfig:
     """When the source counts as moved, and as still (speeds are local, so slow tracking drift of a
     resting object is not mistaken for a grasp)."""
 
+    # Translation decides; turns count only when large, because the estimated turn of a near-symmetric
+    # object (a mug whose handle the hand covers, a plate) jumps while the object itself rests.
     move_m: float = 0.02  # the source has surely moved once this far from where it rested
-    move_deg: float = 10.0
-    still_m_s: float = 0.03  # below this speed (and still_deg_s) it is at rest
-    still_deg_s: float = 10.0
+    move_deg: float = 45.0  # ... or turned this far; a rest holds no turn farther than this from its end
+    still_m_s: float = 0.03  # below this speed it is at rest
     settle_m: float = 0.005  # after the release the source stays this close (and settle_deg) to its rest
-    settle_deg: float = 5.0
+    settle_deg: float = 15.0
     rest_frames: int = 8  # frames that define a rest pose (and the shortest rest at the video's end)
     min_rest_s: float = 3.0  # a rest this long ends a manipulation; a shorter pause (a pour) does not
     blip_frames: int = 3  # a rest broken by this few moving frames (tracking noise) is still a rest
@@ -56,7 +57,7 @@ def find_segments(
             break
         before = np.nonzero(still_world[start:moved])[0]
         grasp = start + (int(before[-1]) if len(before) else 0)
-        rest_start, rest_end = _release(still_target, moved, fps, config)
+        rest_start, rest_end = _release(X_TS, still_target, moved, fps, config)
         release = min(_settled(X_TS, rest_start, rest_end, config), rest_end - 1)
         # Still slowing down: on to where the pace reaches the rest's own noise.
         floor = NOISE_MARGIN * float(
@@ -75,10 +76,12 @@ def find_segments(
 
 def _still(X: np.ndarray, fps: float, config: SegmentConfig) -> tuple[np.ndarray, np.ndarray]:
     """(N,) bool: at rest, with blips of up to config.blip_frames moving frames (noise) closed; and the
-    pace (N,): linear plus angular speed, each relative to its threshold."""
-    linear, angular = speeds(X, fps, SPEED_WINDOW)
-    pace = linear / config.still_m_s + np.degrees(angular) / config.still_deg_s  # (N,) unitless speed
-    still = (linear <= config.still_m_s) & (np.degrees(angular) <= config.still_deg_s)
+    pace (N,): the speed relative to the still threshold."""
+    linear, _ = speeds(X, fps, SPEED_WINDOW)
+    pace = linear / config.still_m_s  # (N,) speed relative to the still threshold
+    # Translation only: the estimated turn of a resting near-symmetric object (a mug whose handle the
+    # hand uncovers) swings fast; large turns are caught by the rest pose test instead.
+    still = linear <= config.still_m_s
     out, i, n = still.copy(), 0, len(still)
     while i < n:
         if still[i]:
@@ -104,18 +107,31 @@ def _first_moved(X: np.ndarray, start: int, config: SegmentConfig) -> int | None
     return None if len(moved) == 0 else start + int(moved[0])
 
 
-def _release(still: np.ndarray, moved: int, fps: float, config: SegmentConfig) -> tuple[int, int]:
-    """The rest [start, end) after `moved` that ends the manipulation: the first of min_rest_s, or one
-    that lasts to the video's end if at least rest_frames long (else the video's last frame)."""
+def _release(
+    X: np.ndarray, still: np.ndarray, moved: int, fps: float, config: SegmentConfig
+) -> tuple[int, int]:
+    """The rest [start, end) after `moved` that ends the manipulation: the first run of still frames
+    that lasts min_rest_s (or to the video's end, if at least rest_frames long) once the frames turned
+    more than move_deg from where it ends are cut off its start (a kettle held still while pouring is
+    not at rest); else the video's last frame."""
     n = len(still)
     hold = max(round(config.min_rest_s * fps), config.rest_frames)
-    run = 0  # length of the still run ending at frame i
-    for i in range(moved, n):
-        run = run + 1 if still[i] else 0
-        if run >= hold:
-            return i - run + 1, i + 1
-    if run >= config.rest_frames:
-        return n - run, n
+    i = moved
+    while i < n:
+        if not still[i]:
+            i += 1
+            continue
+        end = i
+        while end < n and still[end]:
+            end += 1
+        rest = average_pose(X[max(end - config.rest_frames, i) : end])
+        turned = np.nonzero(rotation_distance(X[i:end, :3, :3], rest[:3, :3]) > np.radians(config.move_deg))[
+            0
+        ]
+        start = i + (int(turned[-1]) + 1 if len(turned) else 0)
+        if end - start >= hold or (end == n and end - start >= config.rest_frames):
+            return start, end
+        i = end
     return n - 1, n
 
 
