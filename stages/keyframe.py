@@ -4,7 +4,7 @@ the canonical trajectory as `trajectory.parquet`, with a plot per episode."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +40,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     columns = {k: np.asarray(v) for k, v in table.to_pydict().items()}
     X_TS = poses_from_columns(columns)
     n, fps = len(X_TS), float(report["fps"])
-    config = KeyframeConfig(**{f.name: getattr(params, f.name) for f in fields(KeyframeConfig)})
+    config = params  # the stage's parameters are the keyframe rule's
     is_key, is_end = np.zeros(n, bool), np.zeros(n, bool)
     for segment in report["segments"]:
         grasp, release = segment["grasp"], segment["release"]

@@ -8,15 +8,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pyarrow.parquet as pq
 import trimesh
 
 from spot_pipeline import runner
-from spot_pipeline.geometry import pose_from_quat, rotation_distance
+from spot_pipeline.geometry import rotation_distance
 from spot_pipeline.metrics import add, add_s, auc
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.tasks import TASKS
 from spot_pipeline.tracking.model import TrackedObject
+from spot_pipeline.tracking.tracks import read_tracks
 
 INSTANCE = {"source": 2, "target": 3}
 METHODS = ("render-compare", "icp", "point-tracking")
@@ -104,19 +104,13 @@ def _score_capture(
 ) -> list[dict]:
     info = json.loads((folder / "gt" / capture / "info.json").read_text())
     truth = np.load(folder / "gt" / capture / "poses.npz")
-    tracks = pq.read_table(entry / "tracks.parquet").to_pydict()
-    columns = {k: np.asarray(v) for k, v in tracks.items()}
+    tracks = read_tracks(entry / "tracks.parquet")
     report = json.loads((entry / "track.json").read_text())
     K = np.array(info["K_depth"])
     rows = []
     for role, name in info["objects"].items():
         obj = TrackedObject(name, trimesh.load(folder / "gt" / "meshes" / f"{name}.ply", force="mesh"))
-        part = {k: v[columns["role"] == role] for k, v in columns.items()}
-        order = np.argsort(part["frame_index"])
-        q = np.stack([part[c][order] for c in ("qx", "qy", "qz", "qw")], axis=1)
-        t = np.stack([part[c][order] for c in ("tx", "ty", "tz")], axis=1)
-        status = part["status"][order]
-        X_est = np.stack([pose_from_quat(qi, ti) for qi, ti in zip(q, t, strict=True)])
+        X_est, status = tracks[role].X_CO, tracks[role].status
         X_true = truth[f"X_CO_{role}"]
         seen = visibility(folder, capture, obj, role, X_true, np.repeat(K[None], len(X_true), 0))
         scored = seen >= MIN_VISIBLE
