@@ -24,6 +24,7 @@ from spot_pipeline.tracking.baselines import IcpTracker, PointTracker
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.register import RegisterConfig, register
 from spot_pipeline.tracking.tracker import LOST, REINIT, ObjectTracker, TrackConfig
+from spot_pipeline.tracking.tracks import POSE_COLUMNS
 
 NAME = "track"
 VERSION = "1"
@@ -33,7 +34,6 @@ UPSTREAM = ("ingest", "reconstruct", "segment")
 LIBRARIES = ("spot_pipeline.tracking", "spot_pipeline.render", "spot_pipeline.segment")
 PUBLISH = {"tracks.parquet": "{subject}/tracks.parquet", "track.json": "{subject}/track.json"}
 METHODS = ("render-compare", "icp", "point-tracking")
-POSE_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
 
 
 @dataclass

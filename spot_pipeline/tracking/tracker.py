@@ -111,8 +111,9 @@ class ObjectTracker:
     def _judge(self, obs: Observation, X_CO: np.ndarray) -> tuple[float, bool, np.ndarray]:
         """(confidence, whether enough of the object is in view and unhidden to judge, rendered depth)."""
         fit, visible, rendered = confidence(obs, self.obj, X_CO)
-        self.hidden = visible < self.config.min_visible and int((rendered > 0).sum()) >= 20
-        judged = visible >= self.config.min_visible and int((rendered > 0).sum()) >= 20
+        enough = int((rendered > 0).sum()) >= 20
+        self.hidden = enough and visible < self.config.min_visible
+        judged = enough and visible >= self.config.min_visible
         return fit, judged, rendered
 
     def _reachable(self, X_CO: np.ndarray, X_CW: np.ndarray) -> bool:
