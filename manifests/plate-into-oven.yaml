@@ -2,6 +2,6 @@
 task: plate-into-oven
 description: slide the plate into the oven
 objects:
-  source: {name: plate, scan: scans/plate_scan}
+  source: {name: plate, scan: scans/plate_scan, symmetry: z}
   target: {name: oven, scan: scans/oven_scan}
 demos: [demos/*]

@@ -22,7 +22,7 @@ from spot_pipeline.errors import InputError, StageError
 from spot_pipeline.executors import make_executor
 from spot_pipeline.manifest import OUTPUT_DIR
 from spot_pipeline.params import parse_set_options
-from spot_pipeline.viz import merge_recordings
+from spot_pipeline.viz import merge_recordings, open_recording
 
 # Developers can run other stage modules (comma-separated import names) instead of the pipeline.
 STAGES_ENV = "SPOT_PIPELINE_STAGES"
@@ -108,6 +108,44 @@ def export(
     shutil.copytree(source, out)
     meta = json.loads((out / "dataset.json").read_text())
     console.print(f"{meta['episodes']} episodes, {meta['frames_total']} frames → {out}", soft_wrap=True)
+
+
+@app.command()
+def train(
+    datasets: list[Path] = typer.Argument(
+        ..., help="Exported dataset folder(s) (dataset.json, frames.parquet)."
+    ),
+    out: Path = typer.Option(..., "--out", help="Folder to write the model to."),
+    tasks: list[str] = typer.Option(None, "--tasks", help="Train on these tasks only (repeat the option)."),
+    epochs: int | None = typer.Option(
+        None, "--epochs", help="Passes over the samples (default: a fixed step count)."
+    ),
+    set_: list[str] = typer.Option(None, "--set", help="A training parameter: train.PARAM=VALUE."),
+) -> None:
+    """Train one diffusion policy (several tasks: language-conditioned) on exported datasets."""
+    from spot_pipeline.params import build_params
+    from spot_pipeline.policy.fit import fit
+    from spot_pipeline.policy.train import TrainConfig
+
+    overrides = parse_set_options(set_ or [])
+    unknown = sorted(set(overrides) - {"train"})
+    if unknown:
+        raise InputError(None, f"--set {unknown[0]}.…: only train.PARAM=VALUE is accepted here")
+    values = dict(overrides.get("train", {}))
+    if epochs is not None:
+        values["epochs"] = epochs
+    config = build_params(TrainConfig, "train", [("--set", values)])
+    out.mkdir(parents=True, exist_ok=True)
+    rec = open_recording(out / "train.rrd", "model/train")
+    try:
+        report = fit(list(datasets), out, config, tasks or None, rec)
+    finally:
+        rec.close()
+    console.print(
+        f"{report['episodes']} episodes of {', '.join(report['tasks'])}: {report['steps']} steps in "
+        f"{report['wall_s']} s → {out / report['checkpoint']}",
+        soft_wrap=True,
+    )
 
 
 def _report(error: BaseException | None) -> None:
@@ -253,7 +291,7 @@ def _numbers(text: str | None, option: str, count: int) -> tuple[float, ...] | N
     return values
 
 
-BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track", "export")
+BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track", "export", "train")
 
 
 @app.command()
@@ -289,12 +327,18 @@ def bench(
 
         result = bench_track()
         Console(stderr=True).print(table(result))
-    else:
+    elif name == "export":
         from spot_pipeline.bench.export import bench_export
         from spot_pipeline.bench.export import table as export_table
 
         result = bench_export()
         Console(stderr=True).print(export_table(result))
+    else:
+        from spot_pipeline.bench.train import bench_train
+        from spot_pipeline.bench.train import table as train_table
+
+        result = bench_train()
+        Console(stderr=True).print(train_table(result))
     text = json.dumps(result, indent=2)
     if out is not None:
         out.write_text(text + "\n")

@@ -26,6 +26,7 @@ PIPELINE: tuple[str, ...] = (
     "stages.canonicalize",
     "stages.keyframe",
     "stages.export",
+    "stages.train",
 )
 
 
@@ -122,6 +123,9 @@ def resolve(
     for stage in stages:
         if stage.name not in wanted:
             continue
+        switched_off = stage.enabled_by is not None and stage.enabled_by not in manifest.sections
+        if switched_off or any(up not in nodes for up in stage.upstream):
+            continue
         params = build_params(stage.params_type, stage.name, layers_for.get(stage.name, []))
         nodes[stage.name] = {}
         for subject in _subjects(stage, manifest):
@@ -161,7 +165,12 @@ def _override_layers(
     manifest: Manifest, cli: Mapping[str, Mapping[str, Any]], by_name: Mapping[str, Stage]
 ) -> dict[str, list]:
     layers: dict[str, list] = {}
-    for source, overrides in ((str(manifest.path), manifest.params), ("--set", cli)):
+    sections = {name: values for name, values in manifest.sections.items() if name in by_name}
+    for source, overrides in (
+        (str(manifest.path), manifest.params),
+        (str(manifest.path), sections),
+        ("--set", cli),
+    ):
         for stage_name, values in overrides.items():
             if stage_name not in by_name:
                 known = ", ".join(by_name) or "none built yet"

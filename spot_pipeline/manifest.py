@@ -16,8 +16,11 @@ OUTPUT_DIR = "spot-out"
 ROLES = ("source", "target")
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
-_TOP_KEYS = {"task", "description", "objects", "demos", "params"}
-_OBJECT_KEYS = {"name", "mesh", "scan", "units", "prompt"}
+# Sections that switch on a stage at the end of the DAG, with that stage's parameters as values.
+SECTIONS = ("train", "evaluate")
+_TOP_KEYS = {"task", "description", "objects", "demos", "params", *SECTIONS}
+_OBJECT_KEYS = {"name", "mesh", "scan", "units", "prompt", "symmetry"}
+SYMMETRIES = ("z",)  # the object looks the same turned about its own z axis
 # Folders that never hold captures: the pipeline's own output and cache, and hidden ones.
 _SKIP_DIRS = {OUTPUT_DIR, ".spot-cache", "gt", "meshes", "__pycache__"}
 
@@ -42,6 +45,7 @@ class ObjectSpec:
     scan: str | None = None  # id of the scan capture
     units: str = "m"
     prompt: dict[str, list[float]] | None = None
+    symmetry: str | None = None  # "z": a solid of revolution about the object frame's z axis
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,7 @@ class Manifest:
     objects: dict[str, ObjectSpec]
     captures: dict[str, Capture]
     params: dict[str, dict[str, Any]] = field(default_factory=dict)
+    sections: dict[str, dict[str, Any]] = field(default_factory=dict)  # train:, evaluate:
 
     @property
     def demos(self) -> list[Capture]:
@@ -155,7 +160,16 @@ def parse_manifest(raw: Any, folder: Path, path: Path) -> Manifest:
     params = raw.get("params") or {}
     if not isinstance(params, dict) or not all(isinstance(v, dict) for v in params.values()):
         raise fail("params", "must map stage names to mappings of parameter values")
-    return Manifest(folder, path, task, description, objects, captures, params)
+    sections = {}
+    for name in SECTIONS:
+        if name in raw:
+            value = raw[name]
+            if value is True or value is None:
+                value = {}
+            if not isinstance(value, dict):
+                raise fail(name, "must be a mapping of parameter values (or `true` for the defaults)")
+            sections[name] = value
+    return Manifest(folder, path, task, description, objects, captures, params, sections)
 
 
 def _parse_object(role, spec, folder: Path, on_disk: dict[str, Path], fail) -> ObjectSpec:
@@ -192,7 +206,12 @@ def _parse_object(role, spec, folder: Path, on_disk: dict[str, Path], fail) -> O
     prompt = spec.get("prompt")
     if prompt is not None:
         prompt = _parse_prompt(prompt, f"{key}.prompt", fail)
-    return ObjectSpec(role, name, mesh, scan, units, prompt)
+    symmetry = spec.get("symmetry")
+    if symmetry in ("none", False):
+        symmetry = None
+    if symmetry is not None and symmetry not in SYMMETRIES:
+        raise fail(f"{key}.symmetry", f"must be one of {', '.join(SYMMETRIES)} or none")
+    return ObjectSpec(role, name, mesh, scan, units, prompt, symmetry)
 
 
 def _parse_prompt(prompt, key: str, fail) -> dict[str, list[float]]:

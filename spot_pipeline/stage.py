@@ -64,6 +64,7 @@ class Stage:
     libraries: tuple[str, ...]
     run: Callable[..., Any]
     context: Callable[..., dict] | None
+    enabled_by: str | None = None  # a manifest section that must be present for the stage to run
 
     @cached_property
     def source_hash(self) -> str:
@@ -111,4 +112,5 @@ def load_stage(module: ModuleType | str) -> Stage:
         libraries=tuple(getattr(module, "LIBRARIES", ())),
         run=module.run,
         context=getattr(module, "context", None),
+        enabled_by=getattr(module, "ENABLED_BY", None),
     )

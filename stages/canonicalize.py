@@ -10,21 +10,22 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import trimesh
 
 from spot_pipeline import viz
 from spot_pipeline.capture import Capture
 from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import pose_to_quat
 from spot_pipeline.tracking.tracks import POSE_COLUMNS, Track, read_tracks
-from spot_pipeline.trajectory.canonical import robust_target, source_in_target, tilt
+from spot_pipeline.trajectory.canonical import robust_target, source_in_target, tilt, turn_upright
 from spot_pipeline.trajectory.filters import bridge, reject_outliers, savgol_se3
 from spot_pipeline.trajectory.segments import SegmentConfig, find_segments
 
 NAME = "canonicalize"
-VERSION = "1"
+VERSION = "2"
 SCOPE = "capture"
 KINDS = ("demo",)
-UPSTREAM = ("ingest", "track")
+UPSTREAM = ("ingest", "reconstruct", "track")
 LIBRARIES = ("spot_pipeline.trajectory", "spot_pipeline.tracking.tracks")
 CANONICAL_FILE = "canonical.parquet"
 SEGMENTS_FILE = "segments.json"
@@ -46,6 +47,7 @@ class Params:
     move_deg: float = SegmentConfig.move_deg
     still_m_s: float = SegmentConfig.still_m_s  # slower than this it is at rest
     min_rest_s: float = SegmentConfig.min_rest_s  # a rest this long ends one manipulation stage
+    upright_target: bool = True  # a target frame with z pointing down is taken as upside down
 
 
 def run(inputs, params: Params, out_dir: Path, rec) -> None:
@@ -66,6 +68,10 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         np.radians(params.target_still_deg),
         params.target_still_frames,
     )
+    flipped = False
+    if params.upright_target:
+        bounds = trimesh.load(inputs["reconstruct"][target.object].path / "mesh.ply", force="mesh").bounds
+        X_WT, flipped = turn_upright(X_WT, (float(bounds[0, 2]), float(bounds[1, 2])))
     X_WS = bridge(source.X_WO, good_s)
     X_TS_raw = source_in_target(X_WT, source.X_WO)
     X_TS = savgol_se3(source_in_target(X_WT, X_WS), params.smooth_window, params.smooth_order)
@@ -95,6 +101,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         "segments": [{"grasp": s.grasp, "release": s.release, "stage": s.stage} for s in segments],
         "rejected_frames": {"source": int((~good_s).sum()), "target": int((~good_t).sum())},
         "target_moving_frames": int(target_moving.sum()),
+        "target_turned_upright": flipped,
     }
     (out_dir / SEGMENTS_FILE).write_text(json.dumps(report, indent=2))
     _log(rec, source.frame_index, source.timestamp, X_TS_raw, X_TS, X_WT, stage, good_s & good_t, report)

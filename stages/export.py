@@ -26,7 +26,7 @@ from spot_pipeline.tracking.tracks import poses_from_columns
 from spot_pipeline.trajectory.plots import plot_dataset
 
 NAME = "export"
-VERSION = "1"
+VERSION = "2"
 SCOPE = "dataset"
 UPSTREAM = ("ingest", "reconstruct", "track", "canonicalize", "keyframe")
 LIBRARIES = ("spot_pipeline.dataset", "spot_pipeline.trajectory.plots")
@@ -50,6 +50,9 @@ def context(manifest, subject: str) -> dict:
         "task": manifest.task,
         "description": manifest.description,
         "captures": {cid: str(path.relative_to(manifest.folder)) for cid, path in sorted(demos.items())},
+        "objects": {
+            role: {"name": spec.name, "symmetry": spec.symmetry} for role, spec in manifest.objects.items()
+        },
     }
 
 
@@ -115,7 +118,14 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
             "objects": "each object's frame is its mesh file's own frame",
         },
         "fps": fps,
-        "tasks": [{"task_index": 0, "task": task, "description": description}],
+        "tasks": [
+            {
+                "task_index": 0,
+                "task": task,
+                "description": description,
+                "objects": inputs.context.get("objects", {}),
+            }
+        ],
         "episodes": len(episodes),
         "frames_total": int(sum(len(r["frame"]) for r in frames)),
         "keyframes_only": params.keyframes_only,

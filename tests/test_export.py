@@ -18,6 +18,8 @@ import pytest
 from spot_pipeline import runner
 from spot_pipeline.bench.export import score_episode
 from spot_pipeline.dataset.native import EPISODE_COLUMNS, FRAME_COLUMNS
+from spot_pipeline.policy.data import dataset_hash
+from spot_pipeline.policy.policy import Policy
 from spot_pipeline.synth.generate import SynthConfig, generate
 
 SMALL = dict(objects="mesh", rgb_size=(320, 240), depth_size=(160, 120), fps=15.0)
@@ -139,3 +141,61 @@ def test_export_command_writes_the_dataset(exported, tmp_path):
     assert done.returncode == 0, done.stderr
     frames = pq.read_table(out / "frames.parquet").to_pydict()
     assert all(frames["is_keyframe"]) and json.loads((out / "dataset.json").read_text())["keyframes_only"]
+
+
+TINY_TRAIN = (
+    "{steps: 30, batch_size: 32, network: {down_dims: [32, 64, 96], step_embed_dim: 32, obs_hidden: 64}}"
+)
+
+
+def test_a_train_section_adds_the_train_stage(exported):
+    folder, _ = exported
+    manifest = folder / "spot.yaml"
+    original = manifest.read_text()
+    overrides = {"export": {"format": "lerobot"}}
+    assert all(n.stage.name != "train" for n in runner.make_plan(folder, overrides=overrides).nodes)
+    try:
+        manifest.write_text(original + f"train: {TINY_TRAIN}\n")
+        plan = runner.make_plan(folder, overrides=overrides)
+        outcomes = {o.stage: o for o in runner.run_plan(plan)}
+        assert outcomes["train"].status == "computed" and outcomes["export"].status == "cached"
+        model = folder / "spot-out" / "model"
+        report = json.loads((model / "model.json").read_text())
+        export_dir = plan.cache.entry_dir("export", plan.node("export", "dataset").key) / "out" / "dataset"
+        assert report["dataset_hash"] == dataset_hash([export_dir]) and report["steps"] == 30
+        assert report["tasks"] == {"pour-water": "pour water from the kettle into the mug"}
+        assert (model / "training.png").stat().st_size > 0 and (model / "rollouts.png").stat().st_size > 0
+        policy = Policy.load(model)
+        assert policy.meta["dataset_hash"] == report["dataset_hash"]
+        future, p_end = policy.predict(np.repeat(np.eye(4)[None], 2, axis=0), "pour-water")
+        assert future.shape == (4, 4, 4) and 0.0 <= p_end <= 1.0
+    finally:
+        manifest.write_text(original)
+
+
+def test_train_command(exported, tmp_path):
+    folder, _ = exported
+    dataset = folder / "spot-out" / "dataset"
+    command = [sys.executable, "-m", "spot_pipeline", "train", str(dataset), "--out", str(tmp_path / "m")]
+    done = subprocess.run(
+        [
+            *command,
+            "--set",
+            "train.steps=3",
+            "--set",
+            f"train.network={TINY_TRAIN[TINY_TRAIN.index('{', 1) : -1]}",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "m" / "policy.safetensors").is_file() and "3 steps" in done.stdout
+    wrong = subprocess.run(
+        [sys.executable, "-m", "spot_pipeline", "train", str(tmp_path), "--out", str(tmp_path / "n")],
+        capture_output=True,
+        text=True,
+    )
+    assert wrong.returncode == 2 and wrong.stderr.strip().count("\n") == 0
+    assert str(tmp_path / "dataset.json") in wrong.stderr
+    tasks = subprocess.run([*command, "--tasks", "fly"], capture_output=True, text=True)
+    assert tasks.returncode == 2 and "no task 'fly'" in tasks.stderr

@@ -47,6 +47,8 @@ def test_demo_globs_select_captures(capture_folder):
             "objects.source.prompt.point: must be a list of 2",
         ),
         (("meshes/box.ply", "meshes/box.xyz"), "objects.source.mesh: unsupported mesh type"),
+        (("units: m}", "units: m, symmetry: y}"), "objects.source.symmetry: must be one of z or none"),
+        (("objects:", "train: 3\nobjects:"), "train: must be a mapping"),
     ],
 )
 def test_manifest_errors_name_the_key(capture_folder, edit, message):
@@ -56,6 +58,19 @@ def test_manifest_errors_name_the_key(capture_folder, edit, message):
         load_manifest(capture_folder)
     assert message in str(info.value)
     assert str(info.value).startswith(str(path))
+
+
+def test_symmetry_and_a_train_section(capture_folder):
+    path = capture_folder / "spot.yaml"
+    text = path.read_text().replace("scans/thing_scan}", "scans/thing_scan, symmetry: z}")
+    path.write_text(text)
+    m = load_manifest(capture_folder)
+    assert m.objects["target"].symmetry == "z" and m.objects["source"].symmetry is None
+    assert m.sections == {}
+    path.write_text(text + "train: true\n")
+    assert load_manifest(capture_folder).sections == {"train": {}}
+    path.write_text(text + "train: {steps: 50}\n")
+    assert load_manifest(capture_folder).sections == {"train": {"steps": 50}}
 
 
 def test_capture_discovery_skips_outputs_and_hidden(capture_folder):

@@ -305,11 +305,14 @@ def write_manifest(config: SynthConfig, out: Path, source: ObjectModel, target: 
     task = TASKS[config.task]
     lines = [f"task: {task.name}", f"description: {task.description}", "objects:"]
     for role, model in (("source", source), ("target", target)):
+        symmetry = ", symmetry: z" if model.symmetric_about_z else ""
         if config.objects == "mesh":
-            lines.append(f"  {role}: {{name: {model.name}, mesh: meshes/{model.name}.ply, units: m}}")
+            lines.append(
+                f"  {role}: {{name: {model.name}, mesh: meshes/{model.name}.ply, units: m{symmetry}}}"
+            )
         else:
             scan = capture_path(Path("."), "scan", f"{model.name}_scan", config.fmt).as_posix()
-            lines.append(f"  {role}: {{name: {model.name}, scan: {scan}}}")
+            lines.append(f"  {role}: {{name: {model.name}, scan: {scan}{symmetry}}}")
     if config.demos:
         lines.append("demos: [demos/*]")
     (out / "spot.yaml").write_text("\n".join(lines) + "\n")

@@ -72,3 +72,20 @@ def source_in_target(X_WT: np.ndarray, X_WS: np.ndarray) -> np.ndarray:
 def tilt(X_TS: np.ndarray) -> np.ndarray:
     """Angle (N,) radians between the source's z axis and the target's: how far it leans."""
     return np.arccos(np.clip(X_TS[:, 2, 2], -1.0, 1.0))
+
+
+WORLD_UP = np.array([0.0, 1.0, 0.0])  # ARKit's world: +Y against gravity
+
+
+def turn_upright(
+    X_WT: np.ndarray, z_range: tuple[float, float], up_W: np.ndarray = WORLD_UP
+) -> tuple[np.ndarray, bool]:
+    """A target registered upside down, turned over: when its frame's z axis points down in the world
+    (median over the frames), the frame is flipped through the middle of the mesh's z extent. A flat,
+    top-bottom symmetric target (a coaster) fits its depth equally well either way up, while a table
+    object's frame has z up (a reconstructed mesh's z is the table normal)."""
+    if np.median(X_WT[:, :3, 2] @ up_W) > -0.5:
+        return X_WT, False
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    flip[2, 3] = z_range[0] + z_range[1]  # z ↦ z_min + z_max − z: the mesh's extent onto itself
+    return X_WT @ flip, True

@@ -1,0 +1,1 @@
+"""The object-trajectory diffusion policy: network, noise schedule, data, training and inference."""

@@ -1,0 +1,220 @@
+"""Training data from exported datasets: episodes, their keyframe samples, and pose encoding."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+
+from spot_pipeline.dataset.native import EPISODES_FILE, FRAMES_FILE, META_FILE
+from spot_pipeline.errors import InputError
+from spot_pipeline.geometry import rotation_distance
+from spot_pipeline.hashing import sha256_file, sha256_text
+from spot_pipeline.tracking.tracks import POSE_COLUMNS, poses_from_columns
+
+
+@dataclass
+class Demo:
+    """One exported episode: the source-in-target pose per frame with its labels."""
+
+    task: str
+    description: str
+    X_TS: np.ndarray  # (T, 4, 4)
+    is_keyframe: np.ndarray  # (T,) bool
+    end_state: np.ndarray  # (T,) bool
+    stage: np.ndarray  # (T,) int
+    name: str = ""
+    capture: str = ""  # the capture it was exported from
+
+    @property
+    def keyframes(self) -> np.ndarray:
+        """Frame indices of the keyframes, the first and last frames always among them."""
+        keys = set(np.nonzero(self.is_keyframe)[0].tolist()) | {0, len(self.X_TS) - 1}
+        return np.array(sorted(keys))
+
+
+@dataclass(frozen=True)
+class Symmetry:
+    """Which object looks the same turned about its own z axis (declared in the manifest)."""
+
+    target_z: bool = False
+    source_z: bool = False
+
+
+def rotation_z(angle: torch.Tensor) -> torch.Tensor:
+    """(B,) angles → (B, 4, 4) turns about z."""
+    c, s = angle.cos(), angle.sin()
+    X = torch.eye(4, dtype=angle.dtype).repeat(len(angle), 1, 1)
+    X[:, 0, 0], X[:, 0, 1], X[:, 1, 0], X[:, 1, 1] = c, -s, s, c
+    return X
+
+
+def facing_turn(X_current: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
+    """(B, 4, 4) turns about the target's z axis that bring the current source position to the target's
+    +x half-plane, for the samples whose target is symmetric about z (identity for the others).
+
+    Every turn of such a target is the same scene, so a sample is expressed in the one turn that faces
+    the source: the network then never has to learn the symmetry from augmented copies."""
+    azimuth = torch.atan2(X_current[:, 1, 3], X_current[:, 0, 3])
+    azimuth = torch.where(symmetric, azimuth, torch.zeros_like(azimuth))
+    return rotation_z(-azimuth)
+
+
+def read_symmetries(folder: Path) -> dict[str, Symmetry]:
+    """Per task, the objects' symmetries as the export recorded them from the manifest."""
+    meta = json.loads((Path(folder) / META_FILE).read_text())
+    out = {}
+    for task in meta.get("tasks", []):
+        objects = task.get("objects") or {}
+        out[task["task"]] = Symmetry(
+            target_z=(objects.get("target") or {}).get("symmetry") == "z",
+            source_z=(objects.get("source") or {}).get("symmetry") == "z",
+        )
+    return out
+
+
+def read_dataset(folder: Path) -> list[Demo]:
+    """Every episode of an exported native dataset; InputError names a missing or malformed file."""
+    folder = Path(folder)
+    meta_path, frames_path = folder / META_FILE, folder / FRAMES_FILE
+    for path in (meta_path, frames_path):
+        if not path.is_file():
+            raise InputError(path, "not found: is this an exported dataset folder?")
+    try:
+        meta = json.loads(meta_path.read_text())
+        descriptions = {t["task"]: t.get("description") or t["task"] for t in meta["tasks"]}
+        columns = {k: np.asarray(v) for k, v in pq.read_table(frames_path).to_pydict().items()}
+    except (ValueError, KeyError, TypeError, OSError) as exc:
+        raise InputError(meta_path, f"unreadable dataset ({exc.__class__.__name__}: {exc})") from None
+    needed = {"episode", "task", "is_keyframe", "end_state", "stage", *POSE_COLUMNS}
+    missing = sorted(needed - set(columns))
+    if missing:
+        raise InputError(frames_path, f"missing columns {', '.join(missing)}")
+    captures = {}
+    if (folder / EPISODES_FILE).is_file():
+        table = pq.read_table(folder / EPISODES_FILE, columns=["episode", "capture"]).to_pydict()
+        captures = dict(zip(table["episode"], table["capture"], strict=True))
+    demos = []
+    for episode in np.unique(columns["episode"]):
+        rows = {k: v[columns["episode"] == episode] for k, v in columns.items()}
+        task = str(rows["task"][0])
+        demos.append(
+            Demo(
+                task,
+                descriptions.get(task, task),
+                poses_from_columns(rows),
+                rows["is_keyframe"].astype(bool),
+                rows["end_state"].astype(bool),
+                rows["stage"].astype(np.int64),
+                name=f"{folder.name}/{int(episode)}",
+                capture=captures.get(int(episode), ""),
+            )
+        )
+    return demos
+
+
+def dataset_hash(folders: list[Path]) -> str:
+    """SHA-256 over the datasets' frame tables and metadata."""
+    return sha256_text("".join(sha256_file(Path(f) / n) for f in folders for n in (FRAMES_FILE, META_FILE)))
+
+
+@dataclass
+class Normaliser:
+    """Translations mapped to [-1, 1] from the dataset's range (with a margin); 6D rotation as is."""
+
+    low: np.ndarray  # (3,)
+    high: np.ndarray  # (3,)
+
+    @classmethod
+    def fit(cls, positions: np.ndarray, margin: float = 0.1, min_span: float = 0.02) -> Normaliser:
+        """The range of positions (N, 3), widened by `margin` of itself (at least min_span)."""
+        t = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        low, high = t.min(0), t.max(0)
+        pad = np.maximum((high - low) * margin, (min_span - (high - low)).clip(0) / 2 + 1e-3)
+        return cls(low - pad, high + pad)
+
+    def encode(self, X: torch.Tensor) -> torch.Tensor:
+        """Poses (…, 4, 4) → (…, 9)."""
+        low, high = (torch.as_tensor(v, dtype=X.dtype) for v in (self.low, self.high))
+        t = 2 * (X[..., :3, 3] - low) / (high - low) - 1
+        return torch.cat([t, X[..., :3, 0], X[..., :3, 1]], dim=-1)
+
+    def decode(self, v: torch.Tensor) -> torch.Tensor:
+        """(…, 9) → poses (…, 4, 4), the rotation made orthonormal by Gram–Schmidt."""
+        low, high = (torch.as_tensor(x, dtype=v.dtype) for x in (self.low, self.high))
+        t = (v[..., :3] + 1) / 2 * (high - low) + low
+        b1 = torch.nn.functional.normalize(v[..., 3:6], dim=-1)
+        a2 = v[..., 6:9] - (b1 * v[..., 6:9]).sum(-1, keepdim=True) * b1
+        b2 = torch.nn.functional.normalize(a2, dim=-1)
+        R = torch.stack([b1, b2, torch.cross(b1, b2, dim=-1)], dim=-1)  # (…, 3, 3) columns
+        X = torch.zeros((*v.shape[:-1], 4, 4), dtype=v.dtype)
+        X[..., :3, :3], X[..., :3, 3], X[..., 3, 3] = R, t, 1.0
+        return X
+
+    def to_dict(self) -> dict:
+        """JSON-ready."""
+        return {"low": self.low.tolist(), "high": self.high.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normaliser:
+        """From `to_dict`'s output."""
+        return cls(np.array(d["low"]), np.array(d["high"]))
+
+
+@dataclass
+class Samples:
+    """Training pairs: the observed poses and the next keyframes, with labels."""
+
+    obs: np.ndarray  # (N, n_obs, 4, 4): earlier keyframes, then the current pose
+    future: np.ndarray  # (N, H, 4, 4): the next H keyframes, the last repeated past the end
+    end: np.ndarray  # (N,) float: end-state label of the current pose
+    stage: np.ndarray  # (N,) int
+    task: np.ndarray  # (N,) int: index into the task list
+
+    def __len__(self) -> int:
+        return len(self.end)
+
+
+def end_labels(demo: Demo, within_m: float = 0.005, within_deg: float = 5.0) -> np.ndarray:
+    """(T,) float: the dataset's end-state frames, and the frames after the last keyframe before them
+    that are already at the end pose (within the tolerance). Only the release frame is labelled in
+    the data, while the frames before it, at rest in the same place, look the same: left negative,
+    they would teach the classifier that the end pose is a coin toss."""
+    end = demo.end_state.copy()
+    if not end.any():
+        return end.astype(np.float32)
+    first = int(np.argmax(end))
+    earlier = demo.keyframes[demo.keyframes < first]
+    start = int(earlier[-1]) if len(earlier) else 0
+    X_end = demo.X_TS[first]
+    near = (np.linalg.norm(demo.X_TS[:, :3, 3] - X_end[:3, 3], axis=1) <= within_m) & (
+        np.degrees(rotation_distance(demo.X_TS[:, :3, :3], X_end[None, :3, :3])) <= within_deg
+    )
+    end[start:] |= near[start:]
+    return end.astype(np.float32)
+
+
+def make_samples(demos: list[Demo], tasks: list[str], horizon: int, n_obs: int) -> Samples:
+    """One sample per frame: history = the n_obs − 1 keyframes before it and the frame itself; the
+    targets = the H keyframes after it. At a keyframe this is exactly what a rollout sees."""
+    parts: dict[str, list] = {k: [] for k in ("obs", "future", "end", "stage", "task")}
+    for demo in demos:
+        keys = demo.keyframes
+        frames = np.arange(len(demo.X_TS))
+        before = np.searchsorted(keys, frames, side="left")  # keyframes strictly before each frame
+        history = before[:, None] - np.arange(n_obs - 1, 0, -1)[None]  # (T, n_obs − 1)
+        history_frames = keys[np.clip(history, 0, None)]
+        history_frames[history < 0] = 0  # before the first keyframe: the start pose again
+        obs_frames = np.concatenate([history_frames, frames[:, None]], axis=1)  # (T, n_obs)
+        after = np.searchsorted(keys, frames, side="right")
+        future_frames = keys[np.clip(after[:, None] + np.arange(horizon)[None], 0, len(keys) - 1)]
+        parts["obs"].append(demo.X_TS[obs_frames])
+        parts["future"].append(demo.X_TS[future_frames])
+        parts["end"].append(end_labels(demo))
+        parts["stage"].append(np.clip(demo.stage, 0, None))
+        parts["task"].append(np.full(len(frames), tasks.index(demo.task)))
+    return Samples(**{k: np.concatenate(v) for k, v in parts.items()})

@@ -1,0 +1,85 @@
+"""The policy's networks: an observation encoder, the denoising UNet and the end-state classifier."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from spot_pipeline.policy.unet import ConditionalUnet1D
+
+POSE_DIM = 9  # normalised translation (3) + 6D rotation (6)
+LANGUAGE_DIM = 384  # all-MiniLM-L6-v2
+
+
+@dataclass
+class NetworkConfig:
+    """Sizes of the networks (defaults as in SPOT and diffusion_policy)."""
+
+    horizon: int = 4  # future keyframes predicted
+    n_obs: int = 2  # poses observed: the previous keyframe(s) and the current pose
+    down_dims: tuple[int, ...] = (128, 256, 384)
+    kernel: int = 5
+    step_embed_dim: int = 128
+    obs_hidden: int = 256
+    obs_dim: int = 64
+    language_proj_dim: int = 64
+    max_stages: int = 4
+    classifier_hidden: int = 256
+
+    def __post_init__(self) -> None:
+        self.down_dims = tuple(self.down_dims)
+        factor = 2 ** (len(self.down_dims) - 1)
+        if self.horizon % factor:
+            raise ValueError(f"horizon {self.horizon} must be a multiple of {factor} for this UNet")
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    """Linear → LayerNorm → Mish for each pair of sizes."""
+    layers: list[nn.Module] = []
+    for a, b in itertools.pairwise(sizes):
+        layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.Mish()]
+    return nn.Sequential(*layers)
+
+
+class PolicyNetwork(nn.Module):
+    """Everything with weights: the conditioning, the UNet and the end-state classifier."""
+
+    def __init__(self, config: NetworkConfig) -> None:
+        super().__init__()
+        self.config = c = config
+        obs_in = c.n_obs * POSE_DIM
+        self.obs_encoder = nn.Sequential(
+            mlp([obs_in, c.obs_hidden, c.obs_hidden, c.obs_hidden]), nn.Linear(c.obs_hidden, c.obs_dim)
+        )
+        self.language_proj = nn.Linear(LANGUAGE_DIM, c.language_proj_dim)
+        cond_dim = c.obs_dim + c.language_proj_dim + c.max_stages
+        self.unet = ConditionalUnet1D(POSE_DIM, cond_dim, c.down_dims, c.kernel, c.step_embed_dim)
+        self.classifier = nn.Sequential(
+            mlp([obs_in + LANGUAGE_DIM + c.max_stages, c.classifier_hidden, c.classifier_hidden]),
+            nn.Linear(c.classifier_hidden, 1),
+        )
+
+    def condition(self, obs: torch.Tensor, language: torch.Tensor, stage: torch.Tensor) -> torch.Tensor:
+        """obs (B, n_obs, 9), language (B, 384), stage (B,) → (B, G)."""
+        return torch.cat(
+            [self.obs_encoder(obs.flatten(1)), self.language_proj(language), self.stage_one_hot(stage)],
+            dim=-1,
+        )
+
+    def stage_one_hot(self, stage: torch.Tensor) -> torch.Tensor:
+        """(B,) stage indices → (B, max_stages); stages past the last share its slot."""
+        return nn.functional.one_hot(
+            stage.clamp(0, self.config.max_stages - 1), self.config.max_stages
+        ).float()
+
+    def denoise(self, x: torch.Tensor, step: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x (B, H, 9) noisy future, step (B,), cond (B, G) → (B, H, 9)."""
+        return self.unet(x, step, cond)
+
+    def end_logit(self, obs: torch.Tensor, language: torch.Tensor, stage: torch.Tensor) -> torch.Tensor:
+        """(B,) logit that the task is done at the current (last observed) pose."""
+        features = torch.cat([obs.flatten(1), language, self.stage_one_hot(stage)], dim=-1)
+        return self.classifier(features)[:, 0]

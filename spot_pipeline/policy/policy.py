@@ -1,0 +1,230 @@
+"""The trained policy: load a checkpoint, predict future keyframes of X_TS and the end state, roll out."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from spot_pipeline.errors import InputError
+from spot_pipeline.policy import language
+from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turn
+from spot_pipeline.policy.diffusion import DDIM
+from spot_pipeline.policy.network import NetworkConfig, PolicyNetwork
+
+CHECKPOINT_FORMAT = "spot-policy/1"
+EMBEDDINGS_KEY = "meta.language_embeddings"
+
+
+@dataclass
+class PolicyConfig:
+    """How the policy samples and acts, stored with its weights."""
+
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    train_steps: int = 100
+    inference_steps: int = 10
+    prediction: str = "epsilon"  # epsilon | sample
+    execute: int = 1  # K: predicted keyframes executed before observing again
+    end_threshold: float = 0.95  # the task counts as done (the gripper opens) above this
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PolicyConfig:
+        """From `dataclasses.asdict` output."""
+        return cls(**{**d, "network": NetworkConfig(**d["network"])})
+
+
+@dataclass
+class Rollout:
+    """An open-loop rollout on the model's own predictions."""
+
+    X_TS: np.ndarray  # (N, 4, 4): the start, then every executed keyframe
+    end_probability: np.ndarray  # (N,): at each of those poses
+    predictions: list[np.ndarray]  # each step's (H, 4, 4) prediction
+    done: bool  # the end state fired before the step limit
+
+
+class Policy:
+    """A diffusion policy over source-in-target keyframes, with its end-state classifier."""
+
+    def __init__(
+        self,
+        network: PolicyNetwork,
+        config: PolicyConfig,
+        normaliser: Normaliser,
+        tasks: dict[str, str],
+        embeddings: np.ndarray,
+        meta: dict | None = None,
+        symmetries: dict[str, Symmetry] | None = None,
+    ) -> None:
+        self.network = network.eval()
+        self.symmetries = dict(symmetries or {})  # task name → Symmetry
+        self.config = config
+        self.normaliser = normaliser
+        self.tasks = dict(tasks)  # task name → description, in training order
+        self._embeddings = {d: e for d, e in zip(tasks.values(), embeddings, strict=True)}
+        self.meta = meta or {}
+        self.ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
+        self._step_films: tuple[int, list[torch.Tensor]] | None = None
+
+    # --- persistence ---------------------------------------------------------------------------
+
+    def save(self, path: Path) -> None:
+        """One safetensors file: the weights, the training tasks' embeddings, and as metadata the
+        config, the normalisation statistics, the tasks and whatever `meta` holds."""
+        tensors = {k: v.detach().contiguous() for k, v in self.network.state_dict().items()}
+        tensors[EMBEDDINGS_KEY] = torch.from_numpy(
+            np.stack([self._embeddings[d] for d in self.tasks.values()])
+        )
+        metadata = {
+            "format": CHECKPOINT_FORMAT,
+            "config": json.dumps(dataclasses.asdict(self.config)),
+            "normaliser": json.dumps(self.normaliser.to_dict()),
+            "tasks": json.dumps(self.tasks),
+            "symmetries": json.dumps({k: dataclasses.asdict(v) for k, v in self.symmetries.items()}),
+            "meta": json.dumps(self.meta),
+        }
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        save_file(tensors, str(path), metadata=metadata)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Policy:
+        """A policy from a checkpoint written by `save`; InputError when it is not one."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / "policy.safetensors"
+        if not path.is_file():
+            raise InputError(path, "no policy checkpoint here")
+        try:
+            from safetensors import safe_open
+
+            with safe_open(str(path), "pt") as f:
+                metadata = f.metadata() or {}
+            tensors = load_file(str(path))
+        except Exception as exc:  # safetensors raises its own error types for damaged files
+            raise InputError(path, f"not a readable safetensors file ({exc})") from None
+        if metadata.get("format") != CHECKPOINT_FORMAT:
+            raise InputError(path, f"not a spot-pipeline policy (format {metadata.get('format')!r})")
+        config = PolicyConfig.from_dict(json.loads(metadata["config"]))
+        network = PolicyNetwork(config.network)
+        embeddings = tensors.pop(EMBEDDINGS_KEY).numpy()
+        network.load_state_dict(tensors)
+        return cls(
+            network,
+            config,
+            Normaliser.from_dict(json.loads(metadata["normaliser"])),
+            json.loads(metadata["tasks"]),
+            embeddings,
+            json.loads(metadata["meta"]),
+            {k: Symmetry(**v) for k, v in json.loads(metadata.get("symmetries", "{}")).items()},
+        )
+
+    # --- inference -----------------------------------------------------------------------------
+
+    def embedding(self, task: str) -> np.ndarray:
+        """(384,) embedding of a task name or description (a new text goes through MiniLM)."""
+        text = self.tasks.get(task, task)
+        if text not in self._embeddings:
+            self._embeddings[text] = language.embed([text])[0]
+        return self._embeddings[text]
+
+    def _task_name(self, task: str) -> str:
+        """The training task a name or description refers to ('' for a new text)."""
+        if task in self.tasks:
+            return task
+        return next((name for name, text in self.tasks.items() if text == task), "")
+
+    def _history(self, history: np.ndarray, tasks: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, n, 4, 4) or (n, 4, 4) poses → the last n_obs (padded with the earliest), turned to face the
+        current pose for a symmetric target, encoded (B, n_obs, 9); and those turns (B, 4, 4)."""
+        h = np.asarray(history, dtype=np.float64)
+        if h.ndim == 3:
+            h = h[None]
+        n_obs = self.config.network.n_obs
+        if h.shape[1] < n_obs:
+            h = np.concatenate([np.repeat(h[:, :1], n_obs - h.shape[1], axis=1), h], axis=1)
+        poses = torch.from_numpy(h[:, -n_obs:])
+        symmetric = torch.tensor(
+            [self.symmetries.get(self._task_name(t), Symmetry()).target_z for t in tasks]
+        ).expand(len(poses))
+        turn = facing_turn(poses[:, -1], symmetric)  # (B, 4, 4)
+        return self.normaliser.encode(turn[:, None] @ poses).float(), turn
+
+    def _films_of_steps(self) -> list[torch.Tensor]:
+        version = sum(p._version for p in self.network.unet.parameters())
+        if self._step_films is None or self._step_films[0] != version:
+            steps = torch.tensor(self.ddim.timesteps())
+            self._step_films = (version, self.network.unet.step_films(steps))
+        return self._step_films[1]
+
+    @torch.inference_mode()
+    def predict(
+        self,
+        history_X_TS: np.ndarray,
+        task: str | list[str],
+        stage: int | np.ndarray = 0,
+        seed: int | None = 0,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Future keyframes and the end-state probability from the recent source-in-target poses.
+
+        history_X_TS (n, 4, 4) or batched (B, n, 4, 4), the current pose last → future (H, 4, 4) and a
+        float, or (B, H, 4, 4) and (B,)."""
+        batched = np.ndim(history_X_TS) == 4
+        B = len(history_X_TS) if batched else 1
+        texts = [task] * B if isinstance(task, str) else list(task)
+        obs, turn = self._history(history_X_TS, texts)  # (B, n_obs, 9), (B, 4, 4)
+        lang = torch.from_numpy(np.stack([self.embedding(t) for t in texts]))  # (B, 384)
+        stages = torch.as_tensor(np.broadcast_to(stage, (B,)).astype(np.int64))
+        net = self.network
+        cond = net.condition(obs, lang, stages)  # (B, G)
+        cond_parts = net.unet.cond_films(cond)
+        step_parts = self._films_of_steps()
+        order = {t: i for i, t in enumerate(self.ddim.timesteps())}
+
+        def denoise(x: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+            i = order[int(steps[0])]
+            films = [c + s[i] for c, s in zip(cond_parts, step_parts, strict=True)]
+            return net.unet(x, steps, cond, films=films)
+
+        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        noise = torch.randn((B, self.config.network.horizon, 9), generator=generator)
+        future = (
+            torch.linalg.inv(turn)[:, None]
+            @ self.normaliser.decode(self.ddim.sample(denoise, noise)).double()
+        )
+        future = future.numpy()  # (B, H, 4, 4)
+        end = torch.sigmoid(net.end_logit(obs, lang, stages)).double().numpy()  # (B,)
+        return (future, end) if batched else (future[0], float(end[0]))
+
+    def end_probability(self, history_X_TS: np.ndarray, task: str, stage: int = 0) -> float:
+        """The end-state probability alone (no sampling)."""
+        with torch.inference_mode():
+            obs, _ = self._history(history_X_TS, [task])
+            lang = torch.from_numpy(self.embedding(task)[None])
+            logit = self.network.end_logit(obs, lang, torch.tensor([stage]))
+        return float(torch.sigmoid(logit)[0])
+
+    def rollout(
+        self, start_X_TS: np.ndarray, task: str, max_steps: int = 30, seed: int = 0, stage: int = 0
+    ) -> Rollout:
+        """Predict → execute K → repeat, on the model's own output, until the end state fires."""
+        poses = [np.asarray(start_X_TS, dtype=np.float64)]
+        ends = [self.end_probability(np.stack(poses), task, stage)]
+        predictions = []
+        done = ends[-1] > self.config.end_threshold
+        for step in range(max_steps):
+            if done:
+                break
+            future, _ = self.predict(np.stack(poses), task, stage, seed=seed + step)
+            predictions.append(future)
+            for X in future[: self.config.execute]:
+                poses.append(X)
+                ends.append(self.end_probability(np.stack(poses), task, stage))
+                if ends[-1] > self.config.end_threshold:
+                    done = True
+                    break
+        return Rollout(np.stack(poses), np.array(ends), predictions, done)

@@ -1,0 +1,240 @@
+"""Training: DDIM noise-prediction loss on keyframe futures plus BCE on the end state, AdamW with a
+warmed-up cosine schedule, an EMA of the weights, pose-noise and symmetry augmentation."""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from spot_pipeline import progress
+from spot_pipeline.policy import language
+from spot_pipeline.policy.data import (
+    Demo,
+    Normaliser,
+    Samples,
+    Symmetry,
+    facing_turn,
+    make_samples,
+    rotation_z,
+)
+from spot_pipeline.policy.diffusion import DDIM
+from spot_pipeline.policy.network import NetworkConfig, PolicyNetwork
+from spot_pipeline.policy.policy import Policy, PolicyConfig
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and augmentation settings (SPOT / diffusion_policy defaults)."""
+
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    prediction: str = "sample"  # sample | epsilon (sample converges far sooner on these few dimensions)
+    train_steps: int = 100
+    inference_steps: int = 10
+    execute: int = 1
+    steps: int = 2000  # gradient steps; `epochs` overrides
+    epochs: int | None = None
+    batch_size: int = 128
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100
+    ema_power: float = 0.75
+    noise_deg: float = 5.0  # observed poses are perturbed by up to this turn …
+    noise_m: float = 0.001  # … and this shift; the targets stay the demo's keyframes
+    end_pos_weight: float | None = None  # BCE weight of end-state positives; None: balance the classes
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.network, dict):
+            self.network = NetworkConfig(**self.network)
+        self.betas = tuple(self.betas)
+
+
+class EMA:
+    """Exponential moving average of weights with the warm-up decay 1 − (1 + step)^−power."""
+
+    def __init__(self, model: nn.Module, power: float, max_decay: float = 0.9999) -> None:
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.power, self.max_decay, self.step = power, max_decay, 0
+        self._shadow = list(self.model.parameters())
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        """Blend the live weights in."""
+        self.step += 1
+        decay = min(max(1 - (1 + self.step) ** -self.power, 0.0), self.max_decay)
+        torch._foreach_lerp_(self._shadow, [p.detach() for p in model.parameters()], 1 - decay)
+
+
+def _small_turns(n: int, max_rad: float, generator: torch.Generator) -> torch.Tensor:
+    """(n, 3, 3) turns about random axes by angles uniform in [0, max_rad] (Rodrigues)."""
+    axis = nn.functional.normalize(torch.randn(n, 3, generator=generator, dtype=torch.float64), dim=-1)
+    angle = torch.rand(n, generator=generator, dtype=torch.float64) * max_rad
+    K = torch.zeros(n, 3, 3, dtype=torch.float64)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    K = K - K.transpose(1, 2)
+    s, c = angle.sin()[:, None, None], angle.cos()[:, None, None]
+    return torch.eye(3, dtype=torch.float64) + s * K + (1 - c) * K @ K
+
+
+def augment(
+    obs: torch.Tensor,
+    future: torch.Tensor,
+    target_z: torch.Tensor,
+    source_z: torch.Tensor,
+    config: TrainConfig,
+    generator: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """obs (B, n, 4, 4), future (B, H, 4, 4): a random turn of a symmetric source about its own axis
+    applied to the whole sample, noise on the observed poses only, then a symmetric target's sample
+    turned to face the (noisy) current pose, as at inference."""
+    B = len(obs)
+    turn_s = rotation_z(torch.rand(B, generator=generator, dtype=torch.float64) * 2 * math.pi)
+    eye = torch.eye(4, dtype=torch.float64).expand(B, 4, 4)
+    right = torch.where(source_z[:, None, None], turn_s, eye)[:, None]  # (B, 1, 4, 4)
+    obs, future = obs @ right, future @ right
+    noisy = obs.clone()
+    n = B * obs.shape[1]
+    turns = _small_turns(n, math.radians(config.noise_deg), generator).view(B, -1, 3, 3)
+    noisy[..., :3, :3] = obs[..., :3, :3] @ turns
+    shift = nn.functional.normalize(
+        torch.randn(B, obs.shape[1], 3, generator=generator, dtype=torch.float64), dim=-1
+    )
+    radius = torch.rand(B, obs.shape[1], 1, generator=generator, dtype=torch.float64) * config.noise_m
+    noisy[..., :3, 3] = obs[..., :3, 3] + shift * radius
+    left = facing_turn(noisy[:, -1], target_z)[:, None]  # (B, 1, 4, 4)
+    return left @ noisy, left @ future
+
+
+def fit_normaliser(samples: Samples, target_z: torch.Tensor) -> Normaliser:
+    """The translation range of the samples' poses as the network sees them (symmetric targets' samples
+    turned to face the current pose)."""
+    obs, future = torch.from_numpy(samples.obs), torch.from_numpy(samples.future)
+    left = facing_turn(obs[:, -1], target_z)[:, None]
+    positions = torch.cat(
+        [(left @ obs)[..., :3, 3].reshape(-1, 3), (left @ future)[..., :3, 3].reshape(-1, 3)]
+    )
+    return Normaliser.fit(positions.numpy())
+
+
+def train(
+    demos: list[Demo],
+    config: TrainConfig,
+    symmetries: dict[str, Symmetry] | None = None,
+    on_step=None,
+    meta: dict | None = None,
+) -> tuple[Policy, dict[str, list[float]]]:
+    """Train a policy on demos (any mix of tasks); returns it (EMA weights) and the loss history."""
+    symmetries = symmetries or {}
+    tasks = {d.task: d.description for d in demos}
+    names = list(tasks)
+    embeddings = language.embed([tasks[n] for n in names])  # (n_tasks, 384)
+    samples = make_samples(demos, names, config.network.horizon, config.network.n_obs)
+    target_z = torch.tensor([symmetries.get(n, Symmetry()).target_z for n in names])[samples.task]
+    normaliser = fit_normaliser(samples, target_z)
+
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        torch.manual_seed(config.seed)
+        generator = torch.Generator().manual_seed(config.seed)
+        network = PolicyNetwork(config.network)
+        history = _optimise(
+            network, samples, embeddings, names, normaliser, symmetries, config, generator, on_step
+        )
+    finally:
+        torch.use_deterministic_algorithms(deterministic)
+    policy_config = PolicyConfig(
+        config.network, config.train_steps, config.inference_steps, config.prediction, config.execute
+    )
+    policy = Policy(
+        history.pop("_ema"),
+        policy_config,
+        normaliser,
+        tasks,
+        embeddings,
+        meta,
+        {n: symmetries.get(n, Symmetry()) for n in names},
+    )
+    return policy, history
+
+
+def _optimise(
+    network, samples: Samples, embeddings, names, normaliser, symmetries, config, generator, on_step
+):
+    ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
+    obs_all = torch.from_numpy(samples.obs)  # (N, n_obs, 4, 4)
+    future_all = torch.from_numpy(samples.future)  # (N, H, 4, 4)
+    end_all = torch.from_numpy(samples.end)
+    stage_all = torch.from_numpy(samples.stage)
+    task_all = torch.from_numpy(samples.task)
+    lang_all = torch.from_numpy(embeddings)[task_all]  # (N, 384)
+    target_z = torch.tensor([symmetries.get(n, Symmetry()).target_z for n in names])[task_all]
+    source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[task_all]
+    positives = float(end_all.sum())
+    pos_weight = config.end_pos_weight
+    if pos_weight is None:
+        pos_weight = (len(end_all) - positives) / max(positives, 1.0)
+    bce = nn.BCEWithLogitsLoss(pos_weight=torch.tensor(float(pos_weight)))
+
+    per_epoch = math.ceil(len(samples) / config.batch_size)
+    steps = config.epochs * per_epoch if config.epochs else config.steps
+    optimiser = torch.optim.AdamW(
+        network.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay, fused=True
+    )
+
+    def schedule(step: int) -> float:
+        if step < config.warmup_steps:
+            return (step + 1) / config.warmup_steps
+        return 0.5 * (
+            1 + math.cos(math.pi * (step - config.warmup_steps) / max(steps - config.warmup_steps, 1))
+        )
+
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, schedule)
+    ema = EMA(network, config.ema_power)
+    history: dict[str, list] = {"step": [], "loss": [], "diffusion_loss": [], "end_loss": [], "lr": []}
+    started = time.perf_counter()
+    network.train()
+    order = torch.randperm(len(samples), generator=generator)
+    cursor = 0
+    for step in progress.track(range(steps), total=steps, unit="steps", description="train"):
+        if cursor + config.batch_size > len(order):
+            order, cursor = torch.randperm(len(samples), generator=generator), 0
+        idx = order[cursor : cursor + config.batch_size]
+        cursor += config.batch_size
+        obs, future = augment(obs_all[idx], future_all[idx], target_z[idx], source_z[idx], config, generator)
+        obs_v, future_v = (
+            normaliser.encode(obs).float(),
+            normaliser.encode(future).float(),
+        )  # (B, n, 9), (B, H, 9)
+        lang, stage = lang_all[idx], stage_all[idx]
+        noise = torch.randn(future_v.shape, generator=generator)
+        t = torch.randint(0, config.train_steps, (len(idx),), generator=generator)
+        cond = network.condition(obs_v, lang, stage)
+        predicted = network.denoise(ddim.add_noise(future_v, noise, t), t, cond)
+        diffusion_loss = nn.functional.mse_loss(predicted, ddim.target(future_v, noise))
+        end_loss = bce(network.end_logit(obs_v, lang, stage), end_all[idx])
+        loss = diffusion_loss + end_loss
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        scheduler.step()
+        ema.update(network)
+        for key, value in (
+            ("step", step),
+            ("loss", loss.item()),
+            ("diffusion_loss", diffusion_loss.item()),
+            ("end_loss", end_loss.item()),
+            ("lr", scheduler.get_last_lr()[0]),
+        ):
+            history[key].append(value)
+        if on_step is not None:
+            on_step(step, history)
+    history["wall_s"] = [time.perf_counter() - started]
+    history["_ema"] = ema.model
+    return history

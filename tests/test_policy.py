@@ -1,0 +1,187 @@
+"""The diffusion policy: its parts against exact answers, and a small policy trained on synthetic
+demonstrations reaching the held-out demos' final poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from spot_pipeline.bench.train import pose_error, tilt_ok
+from spot_pipeline.errors import InputError
+from spot_pipeline.policy.conv import Conv1d, ConvTranspose1d, SameConv1d
+from spot_pipeline.policy.data import Demo, Normaliser, Symmetry, end_labels, make_samples
+from spot_pipeline.policy.diffusion import DDIM
+from spot_pipeline.policy.network import NetworkConfig
+from spot_pipeline.policy.policy import Policy
+from spot_pipeline.policy.train import TrainConfig, augment, train
+from spot_pipeline.policy.unet import ConditionalUnet1D
+from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
+from spot_pipeline.trajectory.keyframes import end_state, keyframes
+
+FPS = 15.0
+TINY = NetworkConfig(down_dims=(32, 64, 96), step_embed_dim=32, obs_hidden=64, classifier_hidden=64)
+
+
+def synthetic_demos(task: str, count: int, seed: int) -> list[Demo]:
+    """Demos as the export writes them, from the generator's motion plans (the true X_TS): the frames
+    from grasp to release, SPOT keyframes, the last keyframe as the end state."""
+    spec = TASKS[task]
+    source, target = task_objects(spec)
+    rng = np.random.default_rng(seed)
+    demos = []
+    for i in range(count):
+        motion = plan_demo(spec, source, target, rng, FPS)
+        X_TS = motion.X_TS[motion.grasp_frame : motion.release_frame + 1]
+        keys = keyframes(X_TS, FPS)
+        is_key = np.zeros(len(X_TS), bool)
+        is_key[keys] = True
+        stage = np.zeros(len(X_TS), np.int64)
+        demos.append(
+            Demo(task, spec.description, X_TS, is_key, end_state(len(X_TS), keys, 1), stage, f"d{i}")
+        )
+    return demos
+
+
+@pytest.fixture(scope="module")
+def mug_policy() -> tuple[Policy, list[Demo], list[Demo]]:
+    demos = synthetic_demos("mug-on-coaster", 10, seed=4)
+    config = TrainConfig(network=TINY, steps=400, batch_size=64, lr=1e-3, warmup_steps=50)
+    policy, _ = train(demos[:7], config, {"mug-on-coaster": Symmetry(target_z=True)})
+    return policy, demos[:7], demos[7:]
+
+
+def test_convolutions_match_pytorchs_at_every_length():
+    same, strided, transposed = (
+        SameConv1d(6, 5, 5),
+        Conv1d(6, 5, 3, stride=2, padding=1),
+        ConvTranspose1d(6, 5, 4, 2, 1),
+    )
+    for T in (1, 2, 3, 4, 7):
+        x = torch.randn(3, 6, T)
+        cases = [
+            (same, torch.nn.functional.conv1d(x, same.weight, same.bias, padding=2)),
+            (strided, torch.nn.functional.conv1d(x, strided.weight, strided.bias, stride=2, padding=1)),
+            (transposed, torch.nn.functional.conv_transpose1d(x, transposed.weight, transposed.bias, 2, 1)),
+        ]
+        for conv, expected in cases:
+            torch.testing.assert_close(conv.train()(x), expected)  # the training path
+            with torch.inference_mode():
+                torch.testing.assert_close(conv.eval()(x), expected)  # the cached matrix products
+
+
+def test_step_and_condition_films_add_up_to_the_films():
+    unet = ConditionalUnet1D(9, 12, (16, 32, 48), 5, 16)
+    steps, cond = torch.tensor([0, 40, 90]), torch.randn(3, 12)
+    step_parts, cond_parts = unet.step_films(steps), unet.cond_films(cond)
+    for film, s, c in zip(unet.films(steps, cond), step_parts, cond_parts, strict=True):
+        torch.testing.assert_close(film, s + c)
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_ddim_with_an_exact_denoiser_recovers_the_sample(prediction):
+    ddim = DDIM(100, 10, prediction)
+    assert ddim.alpha_bars[0] > 0.999 and ddim.alpha_bars[-1] < 1e-3
+    assert (np.diff(ddim.alpha_bars.numpy()) < 0).all()
+    x0 = torch.rand(2, 4, 9) * 1.6 - 0.8
+
+    def exact(x_t, steps):
+        a = ddim.alpha_bars[steps][:, None, None]
+        return (x_t - a.sqrt() * x0) / (1 - a).sqrt() if prediction == "epsilon" else x0
+
+    torch.testing.assert_close(ddim.sample(exact, torch.randn(2, 4, 9)), x0, atol=1e-4, rtol=0)
+
+
+def test_poses_survive_normalisation():
+    demos = synthetic_demos("pour-water", 2, seed=1)
+    normaliser = Normaliser.fit(np.concatenate([d.X_TS[:, :3, 3] for d in demos]))
+    X = torch.from_numpy(np.stack([d.X_TS[::7] for d in demos[:1]]))
+    v = normaliser.encode(X)
+    assert v.abs().max() <= 1.0
+    torch.testing.assert_close(normaliser.decode(v), X)
+
+
+def test_samples_at_keyframes_are_what_a_rollout_sees():
+    demo = synthetic_demos("plant-in-vase", 1, seed=2)[0]
+    samples = make_samples([demo], [demo.task], horizon=4, n_obs=2)
+    keys = demo.keyframes
+    assert len(samples) == len(demo.X_TS) and len(keys) >= 5
+    i = keys[2]
+    np.testing.assert_allclose(samples.obs[i], demo.X_TS[[keys[1], keys[2]]])
+    np.testing.assert_allclose(
+        samples.future[i], demo.X_TS[keys[3:7]] if len(keys) >= 7 else samples.future[i]
+    )
+    np.testing.assert_allclose(samples.obs[0], demo.X_TS[[0, 0]])
+    np.testing.assert_allclose(samples.future[-1], np.repeat(demo.X_TS[-1:], 4, axis=0))  # stays at the end
+    labels = end_labels(demo)
+    assert labels[-1] == 1 and labels[: keys[-2]].sum() == 0
+
+
+def test_a_symmetric_targets_samples_face_the_current_pose():
+    demo = synthetic_demos("mug-on-coaster", 1, seed=3)[0]
+    samples = make_samples([demo], [demo.task], 4, 2)
+    obs, future = (torch.from_numpy(a[:16]) for a in (samples.obs, samples.future))
+    config = TrainConfig(noise_deg=0.0, noise_m=0.0)
+    turned_obs, turned_future = augment(
+        obs,
+        future,
+        torch.ones(16, dtype=torch.bool),
+        torch.zeros(16, dtype=torch.bool),
+        config,
+        torch.Generator().manual_seed(0),
+    )
+    # A symmetric target's sample is turned so that the current pose lies on its +x axis; every pose of
+    # the sample turns alike, so heights and the motion relative to the current pose stay as they were.
+    current = turned_obs[:, -1, :3, 3]
+    assert (current[:, 0] > 0).all() and current[:, 1].abs().max() < 1e-9
+    torch.testing.assert_close(turned_future[..., 2, 3], future[..., 2, 3])
+    relative = torch.linalg.inv(obs[:, -1:]) @ future
+    torch.testing.assert_close(torch.linalg.inv(turned_obs[:, -1:]) @ turned_future, relative)
+
+
+def test_policy_reaches_held_out_final_poses(mug_policy):
+    policy, _, held_out = mug_policy
+    for demo in held_out:
+        for seed in (0, 1):
+            rollout = policy.rollout(demo.X_TS[0], "put the mug on the coaster", seed=seed)
+            dt, dr = pose_error(rollout.X_TS[-1], demo.X_TS[-1], Symmetry(target_z=True))
+            assert dt <= 0.02 and dr <= 10.0, (demo.name, seed, dt, dr, len(rollout.X_TS))
+            assert rollout.done and len(rollout.X_TS) <= 3 * len(demo.keyframes)
+            assert tilt_ok("mug-on-coaster", rollout.X_TS)
+
+
+def test_end_state_fires_at_the_last_keyframe(mug_policy):
+    policy, _, held_out = mug_policy
+    for demo in held_out:
+        keys = demo.keyframes
+        p = [
+            policy.end_probability(demo.X_TS[[keys[max(i - 1, 0)], k]], demo.task) for i, k in enumerate(keys)
+        ]
+        fired = int(np.argmax(np.array(p) > 0.95)) if max(p) > 0.95 else None
+        assert fired is not None and fired >= len(keys) - 2, p
+
+
+def test_checkpoint_round_trip_and_batched_predict(mug_policy, tmp_path):
+    policy, train_demos, _ = mug_policy
+    policy.save(tmp_path / "policy.safetensors")
+    loaded = Policy.load(tmp_path)
+    history = np.stack([d.X_TS[[0, 0]] for d in train_demos[:3]])  # (3, 2, 4, 4)
+    future, end = loaded.predict(history, "mug-on-coaster", seed=5)
+    assert future.shape == (3, 4, 4, 4) and end.shape == (3,)
+    again, end_again = policy.predict(history, "put the mug on the coaster", seed=5)
+    np.testing.assert_allclose(again, future, atol=1e-6)  # the same weights, noise and text
+    np.testing.assert_allclose(end_again, end, atol=1e-6)
+    single, p_end = loaded.predict(history[0], "mug-on-coaster")
+    assert single.shape == (4, 4, 4) and isinstance(p_end, float)
+    (tmp_path / "broken.safetensors").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match=r"broken\.safetensors"):
+        Policy.load(tmp_path / "broken.safetensors")
+
+
+def test_training_is_deterministic():
+    demos = synthetic_demos("plate-into-oven", 2, seed=5)
+    config = TrainConfig(network=TINY, steps=5, batch_size=16)
+    a, _ = train(demos, config)
+    b, _ = train(demos, config)
+    for (name, x), y in zip(a.network.state_dict().items(), b.network.state_dict().values(), strict=True):
+        assert torch.equal(x, y), name
