@@ -14,10 +14,13 @@ import pandas as pd
 import polars as pl
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
 
 from spot_pipeline import runner
 from spot_pipeline.bench.export import score_episode
+from spot_pipeline.cli import app
 from spot_pipeline.dataset.native import EPISODE_COLUMNS, FRAME_COLUMNS
+from spot_pipeline.errors import InputError
 from spot_pipeline.policy.data import dataset_hash
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.synth.generate import SynthConfig, generate
@@ -176,20 +179,13 @@ def test_a_train_section_adds_the_train_stage(exported):
 def test_train_command(exported, tmp_path):
     folder, _ = exported
     dataset = folder / "spot-out" / "dataset"
-    command = [sys.executable, "-m", "spot_pipeline", "train", str(dataset), "--out", str(tmp_path / "m")]
-    done = subprocess.run(
-        [
-            *command,
-            "--set",
-            "train.steps=3",
-            "--set",
-            f"train.network={TINY_TRAIN[TINY_TRAIN.index('{', 1) : -1]}",
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 0, done.stderr
-    assert (tmp_path / "m" / "policy.safetensors").is_file() and "3 steps" in done.stdout
+    network = TINY_TRAIN[TINY_TRAIN.index("{", 1) : -1]
+    command = ["train", str(dataset), "--out", str(tmp_path / "m"), "--set", "train.steps=3"]
+    done = CliRunner().invoke(app, [*command, "--set", f"train.network={network}"])  # in-process: quick
+    assert done.exit_code == 0, done.output
+    assert Policy.load(tmp_path / "m").network.config.down_dims == (32, 64, 96) and "3 steps" in done.output
+    unknown = CliRunner().invoke(app, [*command, "--tasks", "fly"])
+    assert isinstance(unknown.exception, InputError) and "no task 'fly'" in str(unknown.exception)
     wrong = subprocess.run(
         [sys.executable, "-m", "spot_pipeline", "train", str(tmp_path), "--out", str(tmp_path / "n")],
         capture_output=True,
@@ -197,5 +193,3 @@ def test_train_command(exported, tmp_path):
     )
     assert wrong.returncode == 2 and wrong.stderr.strip().count("\n") == 0
     assert str(tmp_path / "dataset.json") in wrong.stderr
-    tasks = subprocess.run([*command, "--tasks", "fly"], capture_output=True, text=True)
-    assert tasks.returncode == 2 and "no task 'fly'" in tasks.stderr

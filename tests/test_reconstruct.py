@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +89,17 @@ def test_scan_without_poses_is_reconstructed_by_structure_from_motion(tmp_path):
     folder = _scan_folder(tmp_path / "sfm", fmt="folder", drift_m=0.0, drift_deg=0.0)
     for poses in folder.glob("**/poses.txt"):
         poses.unlink()
+    # Only the mug goes through SfM (the slow part); the coaster is given as its mesh.
+    shutil.rmtree(folder / "scans" / "coaster_scan")
+    manifest = folder / "spot.yaml"
+    lines = manifest.read_text().splitlines()
+    lines = [
+        "  target: {name: coaster, mesh: gt/meshes/coaster.ply, units: m}"
+        if "name: coaster" in line
+        else line
+        for line in lines
+    ]
+    manifest.write_text("\n".join(lines) + "\n")
     mesh, info, entry = _reconstruct(folder)["mug"]
     assert info["estimated_poses"]["registered"] >= 50
     # SfM has a world of its own: the rigid fit of its camera centres to the true ones maps it.

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +20,21 @@ from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.network import NetworkConfig, PolicyNetwork
 
 CHECKPOINT_FORMAT = "spot-policy/1"
+# A prediction this small is a chain of tiny matrix products: a second thread only adds hand-offs.
+SMALL_BATCH = 8
+
+
+@contextlib.contextmanager
+def _threads(count: int | None) -> Iterator[None]:
+    previous = torch.get_num_threads()
+    if count is not None:
+        torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 EMBEDDINGS_KEY = "meta.language_embeddings"
 
 
@@ -161,7 +178,6 @@ class Policy:
             self._step_films = (version, self.network.unet.step_films(steps))
         return self._step_films[1]
 
-    @torch.inference_mode()
     def predict(
         self,
         history_X_TS: np.ndarray,
@@ -175,6 +191,11 @@ class Policy:
         float, or (B, H, 4, 4) and (B,)."""
         batched = np.ndim(history_X_TS) == 4
         B = len(history_X_TS) if batched else 1
+        with torch.inference_mode(), _threads(1 if B <= SMALL_BATCH else None):
+            future, end = self._predict(history_X_TS, task, stage, seed, B)
+        return (future, end) if batched else (future[0], float(end[0]))
+
+    def _predict(self, history_X_TS, task, stage, seed, B: int) -> tuple[np.ndarray, np.ndarray]:
         texts = [task] * B if isinstance(task, str) else list(task)
         obs, turn = self._history(history_X_TS, texts)  # (B, n_obs, 9), (B, 4, 4)
         lang = torch.from_numpy(np.stack([self.embedding(t) for t in texts]))  # (B, 384)
@@ -198,7 +219,7 @@ class Policy:
         )
         future = future.numpy()  # (B, H, 4, 4)
         end = torch.sigmoid(net.end_logit(obs, lang, stages)).double().numpy()  # (B,)
-        return (future, end) if batched else (future[0], float(end[0]))
+        return future, end
 
     def end_probability(self, history_X_TS: np.ndarray, task: str, stage: int = 0) -> float:
         """The end-state probability alone (no sampling)."""
