@@ -13,13 +13,14 @@ def _inference(module: nn.Module) -> bool:
 
 
 class _WeightCache:
-    """Weights rearranged once per version of the parameter (an optimiser step or a load bumps it)."""
+    """Weights rearranged once per version of the parameter (an optimiser step, a load, a move)."""
 
     def __init__(self) -> None:
         self._entries: dict = {}
 
     def get(self, weight: torch.Tensor, key, make) -> torch.Tensor:
-        version = weight._version
+        # An in-place update bumps the version; `.to()` or `.data =` swaps the storage instead.
+        version = (weight._version, weight.data_ptr(), weight.dtype)
         entry = self._entries.get(key)
         if entry is None or entry[0] != version:
             entry = (version, make())
