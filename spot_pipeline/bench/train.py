@@ -13,6 +13,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from spot_pipeline.bench.train_data import BenchData, build
 from spot_pipeline.geometry import rotation_distance
@@ -29,10 +30,7 @@ _TURNS = np.linspace(0, 2 * np.pi, 360, endpoint=False)
 
 
 def _rz(angles: np.ndarray) -> np.ndarray:
-    c, s = np.cos(angles), np.sin(angles)
-    R = np.zeros((len(angles), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1
-    return R
+    return Rotation.from_rotvec(np.outer(angles, [0.0, 0.0, 1.0])).as_matrix()  # (N, 3, 3)
 
 
 def pose_error(X_a: np.ndarray, X_b: np.ndarray, symmetry: Symmetry) -> tuple[float, float]:
