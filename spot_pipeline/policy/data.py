@@ -12,7 +12,7 @@ import torch
 
 from spot_pipeline.dataset.native import EPISODES_FILE, FRAMES_FILE, META_FILE
 from spot_pipeline.errors import InputError
-from spot_pipeline.geometry import rotation_distance
+from spot_pipeline.geometry import rotation_distance, rotation_from_6d
 from spot_pipeline.hashing import sha256_file, sha256_text
 from spot_pipeline.tracking.tracks import POSE_COLUMNS, poses_from_columns
 
@@ -145,15 +145,12 @@ class Normaliser:
 
     def decode(self, v: torch.Tensor) -> torch.Tensor:
         """(…, 9) → poses (…, 4, 4), the rotation made orthonormal by Gram–Schmidt."""
-        low, high = (torch.as_tensor(x, dtype=v.dtype) for x in (self.low, self.high))
-        t = (v[..., :3] + 1) / 2 * (high - low) + low
-        b1 = torch.nn.functional.normalize(v[..., 3:6], dim=-1)
-        a2 = v[..., 6:9] - (b1 * v[..., 6:9]).sum(-1, keepdim=True) * b1
-        b2 = torch.nn.functional.normalize(a2, dim=-1)
-        R = torch.stack([b1, b2, torch.cross(b1, b2, dim=-1)], dim=-1)  # (…, 3, 3) columns
-        X = torch.zeros((*v.shape[:-1], 4, 4), dtype=v.dtype)
-        X[..., :3, :3], X[..., :3, 3], X[..., 3, 3] = R, t, 1.0
-        return X
+        v = v.detach().double().numpy()
+        X = np.zeros((*v.shape[:-1], 4, 4))
+        X[..., :3, :3] = rotation_from_6d(v[..., 3:])
+        X[..., :3, 3] = (v[..., :3] + 1) / 2 * (self.high - self.low) + self.low
+        X[..., 3, 3] = 1.0
+        return torch.from_numpy(X)
 
     def to_dict(self) -> dict:
         """JSON-ready."""

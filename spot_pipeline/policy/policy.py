@@ -213,10 +213,7 @@ class Policy:
 
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         noise = torch.randn((B, self.config.network.horizon, 9), generator=generator)
-        future = (
-            torch.linalg.inv(turn)[:, None]
-            @ self.normaliser.decode(self.ddim.sample(denoise, noise)).double()
-        )
+        future = torch.linalg.inv(turn)[:, None] @ self.normaliser.decode(self.ddim.sample(denoise, noise))
         future = future.numpy()  # (B, H, 4, 4)
         end = torch.sigmoid(net.end_logit(obs, lang, stages)).double().numpy()  # (B,)
         return future, end

@@ -9,6 +9,7 @@ import time
 from dataclasses import dataclass, field
 
 import torch
+from scipy.spatial.transform import Rotation
 from torch import nn
 
 from spot_pipeline import progress
@@ -72,14 +73,10 @@ class EMA:
 
 
 def _small_turns(n: int, max_rad: float, generator: torch.Generator) -> torch.Tensor:
-    """(n, 3, 3) turns about random axes by angles uniform in [0, max_rad] (Rodrigues)."""
+    """(n, 3, 3) turns about random axes by angles uniform in [0, max_rad]."""
     axis = nn.functional.normalize(torch.randn(n, 3, generator=generator, dtype=torch.float64), dim=-1)
-    angle = torch.rand(n, generator=generator, dtype=torch.float64) * max_rad
-    K = torch.zeros(n, 3, 3, dtype=torch.float64)
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    K = K - K.transpose(1, 2)
-    s, c = angle.sin()[:, None, None], angle.cos()[:, None, None]
-    return torch.eye(3, dtype=torch.float64) + s * K + (1 - c) * K @ K
+    angle = torch.rand(n, 1, generator=generator, dtype=torch.float64) * max_rad
+    return torch.from_numpy(Rotation.from_rotvec((axis * angle).numpy()).as_matrix())
 
 
 def augment(
@@ -136,6 +133,7 @@ def train(
     embeddings = language.embed([tasks[n] for n in names])  # (n_tasks, 384)
     samples = make_samples(demos, names, config.network.horizon, config.network.n_obs)
     target_z = torch.tensor([symmetries.get(n, Symmetry()).target_z for n in names])[samples.task]
+    source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[samples.task]
     normaliser = fit_normaliser(samples, target_z)
 
     deterministic = torch.are_deterministic_algorithms_enabled()
@@ -145,7 +143,7 @@ def train(
         generator = torch.Generator().manual_seed(config.seed)
         network = PolicyNetwork(config.network)
         history = _optimise(
-            network, samples, embeddings, names, normaliser, symmetries, config, generator, on_step
+            network, samples, embeddings, normaliser, (target_z, source_z), config, generator, on_step
         )
     finally:
         torch.use_deterministic_algorithms(deterministic)
@@ -164,9 +162,7 @@ def train(
     return policy, history
 
 
-def _optimise(
-    network, samples: Samples, embeddings, names, normaliser, symmetries, config, generator, on_step
-):
+def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, config, generator, on_step):
     ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
     obs_all = torch.from_numpy(samples.obs)  # (N, n_obs, 4, 4)
     future_all = torch.from_numpy(samples.future)  # (N, H, 4, 4)
@@ -174,8 +170,7 @@ def _optimise(
     stage_all = torch.from_numpy(samples.stage)
     task_all = torch.from_numpy(samples.task)
     lang_all = torch.from_numpy(embeddings)[task_all]  # (N, 384)
-    target_z = torch.tensor([symmetries.get(n, Symmetry()).target_z for n in names])[task_all]
-    source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[task_all]
+    target_z, source_z = turns_about_z  # (N,) bool each: the sample's target, source is symmetric
     positives = float(end_all.sum())
     pos_weight = config.end_pos_weight
     if pos_weight is None:
