@@ -148,6 +148,56 @@ def train(
     )
 
 
+@app.command()
+def evaluate(
+    model: Path = typer.Argument(..., help="Model folder (policy.safetensors) or checkpoint file."),
+    out: Path | None = typer.Option(None, "--out", help="Folder for the results (default: MODEL/../eval)."),
+    tasks: list[str] = typer.Option(None, "--tasks", help="Evaluate these tasks only (repeat the option)."),
+    episodes: int | None = typer.Option(None, "--episodes", help="Episodes per table cell."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of the scenes and the noise."),
+    modes: list[str] = typer.Option(None, "--mode", help="oracle and/or perception (repeat; default both)."),
+    perturbations: list[str] = typer.Option(
+        None, "--perturbation", help="none, slip, move-target (repeat; default none and slip)."
+    ),
+    baseline: Path | None = typer.Option(
+        None, "--baseline", help="A model trained on point-tracking trajectories, run as a baseline."
+    ),
+    datasets: list[Path] = typer.Option(
+        None, "--dataset", help="Dataset folder(s) with the meshes and demos (default: the model's)."
+    ),
+    set_: list[str] = typer.Option(None, "--set", help="An evaluation parameter: evaluate.PARAM=VALUE."),
+) -> None:
+    """Run the policy in closed loop on a simulated Franka Panda; write a table, a chart and recordings."""
+    from spot_pipeline.params import build_params
+    from spot_pipeline.sim.evaluate import evaluate as run_evaluation
+    from stages.evaluate import Params, config_of
+
+    overrides = parse_set_options(set_ or [])
+    unknown = sorted(set(overrides) - {"evaluate"})
+    if unknown:
+        raise InputError(None, f"--set {unknown[0]}.…: only evaluate.PARAM=VALUE is accepted here")
+    values = dict(overrides.get("evaluate", {}))
+    given = {
+        "episodes": episodes,
+        "seed": seed,
+        "modes": modes or None,
+        "perturbations": perturbations or None,
+    }
+    values.update({k: v for k, v in given.items() if v is not None})
+    params = build_params(Params, "evaluate", [("--set", values)])
+    model_dir = model if model.is_dir() else model.parent
+    out = out or model_dir.parent / "eval"
+    report = run_evaluation(model, out, config_of(params), tasks or None, datasets or None, baseline)
+    for row in report["overall"]:
+        console.print(
+            f"{row['method']:>14} {row['mode']:>10} {row['perturbation']:>11}: "
+            f"success {100 * row['mean_success']:.0f}% (worst task {100 * row['worst_task_success']:.0f}%), "
+            f"constraints kept {100 * row['constraint_compliance']:.0f}%",
+            soft_wrap=True,
+        )
+    console.print(f"{report['wall_s']} s → {out / 'results.md'}", soft_wrap=True)
+
+
 def _report(error: BaseException | None) -> None:
     if _debug and error is not None:
         traceback.print_exception(error)

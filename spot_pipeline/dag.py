@@ -27,6 +27,7 @@ PIPELINE: tuple[str, ...] = (
     "stages.keyframe",
     "stages.export",
     "stages.train",
+    "stages.evaluate",
 )
 
 

@@ -4,6 +4,7 @@ request — with an overview plot."""
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from spot_pipeline.tracking.tracks import poses_from_columns
 from spot_pipeline.trajectory.plots import plot_dataset
 
 NAME = "export"
-VERSION = "2"
+VERSION = "3"
 SCOPE = "dataset"
 UPSTREAM = ("ingest", "reconstruct", "track", "canonicalize", "keyframe")
 LIBRARIES = ("spot_pipeline.dataset", "spot_pipeline.trajectory.plots")
@@ -54,6 +55,19 @@ def context(manifest, subject: str) -> dict:
             role: {"name": spec.name, "symmetry": spec.symmetry} for role, spec in manifest.objects.items()
         },
     }
+
+
+def _copy_meshes(inputs, out: Path) -> dict:
+    """Each object's mesh into dataset/meshes/, so a dataset (and a model trained on it) can be simulated
+    without the capture folder; the task's objects with the meshes' relative paths."""
+    objects = {role: dict(spec) for role, spec in inputs.context.get("objects", {}).items()}
+    (out / "meshes").mkdir(parents=True, exist_ok=True)
+    for spec in objects.values():
+        if spec["name"] in inputs["reconstruct"]:
+            relative = f"meshes/{spec['name']}.ply"
+            shutil.copyfile(inputs["reconstruct"][spec["name"]].path / "mesh.ply", out / relative)
+            spec["mesh"] = relative
+    return objects
 
 
 def run(inputs, params: Params, out_dir: Path, rec) -> None:
@@ -109,6 +123,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     if not episodes:
         raise InputError(None, "export: no demo has a manipulation to export")
     out = out_dir / "dataset"
+    objects = _copy_meshes(inputs, out)
     fps = round(float(np.median(fps_all)), 3)  # timestamps give 14.9999 for a 15 fps video
     meta = {
         "units": {"length": "m", "time": "s", "angle": "rad", "quaternion": "qx, qy, qz, qw (scalar last)"},
@@ -123,7 +138,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
                 "task_index": 0,
                 "task": task,
                 "description": description,
-                "objects": inputs.context.get("objects", {}),
+                "objects": objects,
             }
         ],
         "episodes": len(episodes),

@@ -72,3 +72,11 @@ def synth_folders(tmp_path_factory) -> dict[str, Path]:
         generate(SynthConfig("mug-on-coaster", demos=1, seed=3, fmt=fmt, **SMALL_SYNTH), folder)
         out[fmt] = folder
     return out
+
+
+@pytest.fixture(scope="session")
+def mug_policy():
+    """A tiny policy trained on generator demos of mug-on-coaster, with its training and held-out demos."""
+    from policy_fixtures import train_mug_policy
+
+    return train_mug_policy()

@@ -6,49 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from policy_fixtures import TINY, synthetic_demos
 
 from spot_pipeline.bench.train import pose_error, tilt_ok
 from spot_pipeline.errors import InputError
 from spot_pipeline.policy.conv import Conv1d, ConvTranspose1d, SameConv1d
-from spot_pipeline.policy.data import Demo, Normaliser, Symmetry, end_labels, make_samples
+from spot_pipeline.policy.data import Normaliser, Symmetry, end_labels, make_samples
 from spot_pipeline.policy.diffusion import DDIM
-from spot_pipeline.policy.network import NetworkConfig
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.policy.train import TrainConfig, augment, train
 from spot_pipeline.policy.unet import ConditionalUnet1D
-from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
-from spot_pipeline.trajectory.keyframes import end_state, keyframes
-
-FPS = 15.0
-TINY = NetworkConfig(down_dims=(32, 64, 96), step_embed_dim=32, obs_hidden=64, classifier_hidden=64)
-
-
-def synthetic_demos(task: str, count: int, seed: int) -> list[Demo]:
-    """Demos as the export writes them, from the generator's motion plans (the true X_TS): the frames
-    from grasp to release, SPOT keyframes, the last keyframe as the end state."""
-    spec = TASKS[task]
-    source, target = task_objects(spec)
-    rng = np.random.default_rng(seed)
-    demos = []
-    for i in range(count):
-        motion = plan_demo(spec, source, target, rng, FPS)
-        X_TS = motion.X_TS[motion.grasp_frame : motion.release_frame + 1]
-        keys = keyframes(X_TS, FPS)
-        is_key = np.zeros(len(X_TS), bool)
-        is_key[keys] = True
-        stage = np.zeros(len(X_TS), np.int64)
-        demos.append(
-            Demo(task, spec.description, X_TS, is_key, end_state(len(X_TS), keys, 1), stage, f"d{i}")
-        )
-    return demos
-
-
-@pytest.fixture(scope="module")
-def mug_policy() -> tuple[Policy, list[Demo], list[Demo]]:
-    demos = synthetic_demos("mug-on-coaster", 10, seed=4)
-    config = TrainConfig(network=TINY, steps=400, batch_size=64, lr=1e-3, warmup_steps=50)
-    policy, _ = train(demos[:7], config, {"mug-on-coaster": Symmetry(target_z=True)})
-    return policy, demos[:7], demos[7:]
 
 
 def test_convolutions_match_pytorchs_at_every_length():

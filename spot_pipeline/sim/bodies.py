@@ -1,0 +1,133 @@
+"""PyBullet bodies from meshes: convex pieces for what moves, triangle meshes for what stands."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pybullet as pb
+import trimesh
+
+from spot_pipeline.geometry import pose_from_quat, pose_to_quat
+
+DENSITY_KG_M3 = 500.0  # a ceramic mug or a filled kettle, counted over its closed volume
+MASS_RANGE_KG = (0.05, 0.8)  # what a Panda carries comfortably
+VISUAL_FACES = 3000  # PyBullet's CPU renderer costs by the triangle
+
+
+def _mesh_digest(mesh: trimesh.Trimesh) -> str:
+    h = hashlib.sha256(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _write_obj(mesh: trimesh.Trimesh, path: Path) -> None:
+    tmp = path.with_suffix(".tmp.obj")
+    trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(tmp)
+    tmp.replace(path)
+
+
+def _decimated(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
+    """The mesh with at most `faces` triangles (open3d's quadric decimation), for the CPU renderer."""
+    if len(mesh.faces) <= faces:
+        return mesh
+    o3d_mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
+    )
+    simple = o3d_mesh.simplify_quadric_decimation(faces)
+    return trimesh.Trimesh(np.asarray(simple.vertices), np.asarray(simple.triangles), process=False)
+
+
+def mesh_files(mesh: trimesh.Trimesh, folder: Path, pieces: bool) -> tuple[Path, Path, Path | None]:
+    """The mesh as OBJ files for PyBullet: exact (collision of what stands), decimated (what the camera
+    renders) and, when `pieces`, its convex decomposition by PyBullet's V-HACD (collision of what moves);
+    each written once per mesh content into `folder`."""
+    folder.mkdir(parents=True, exist_ok=True)
+    digest = _mesh_digest(mesh)
+    obj, visual = folder / f"{digest}.obj", folder / f"{digest}.visual.obj"
+    if not obj.is_file():
+        _write_obj(mesh, obj)
+    if not visual.is_file():
+        _write_obj(_decimated(mesh, VISUAL_FACES), visual)
+    if not pieces:
+        return obj, visual, None
+    hulls = folder / f"{digest}.vhacd.obj"
+    if not hulls.is_file():
+        tmp = hulls.with_suffix(".tmp.obj")
+        # Resolution and depth enough to keep a mug's cavity and a plant's pot apart from its leaves.
+        pb.vhacd(str(obj), str(tmp), str(folder / f"{digest}.vhacd.log"), resolution=200000, depth=12)
+        tmp.replace(hulls)
+    return obj, visual, hulls
+
+
+def mean_colour(mesh: trimesh.Trimesh) -> list[float]:
+    """The mesh's mean vertex colour as RGBA in [0, 1] (mid grey without colours)."""
+    colours = getattr(mesh.visual, "vertex_colors", None)
+    if colours is None or len(colours) != len(mesh.vertices):
+        return [0.6, 0.6, 0.6, 1.0]
+    rgb = np.asarray(colours, np.float64)[:, :3].mean(axis=0) / 255.0
+    return [*rgb.tolist(), 1.0]
+
+
+def mass_of(mesh: trimesh.Trimesh) -> float:
+    """A plausible mass from the closed volume (the convex hull's where the mesh is not watertight)."""
+    volume = mesh.volume if mesh.is_watertight else mesh.convex_hull.volume
+    return float(np.clip(abs(volume) * DENSITY_KG_M3, *MASS_RANGE_KG))
+
+
+def add_object(
+    client: int,
+    mesh: trimesh.Trimesh,
+    X_WO: np.ndarray,
+    folder: Path,
+    dynamic: bool,
+    friction: float = 1.0,
+) -> int:
+    """A body for the mesh at X_WO: dynamic ones collide through convex pieces, static ones through the
+    exact triangle mesh (a vase's or an oven's cavity must stay open)."""
+    obj, visual_obj, hulls = mesh_files(mesh, folder, pieces=dynamic)
+    if dynamic:
+        collision = pb.createCollisionShape(pb.GEOM_MESH, fileName=str(hulls), physicsClientId=client)
+    else:
+        collision = pb.createCollisionShape(
+            pb.GEOM_MESH, fileName=str(obj), flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client
+        )
+    visual = pb.createVisualShape(
+        pb.GEOM_MESH, fileName=str(visual_obj), rgbaColor=mean_colour(mesh), physicsClientId=client
+    )
+    q, t = pose_to_quat(X_WO)
+    body = pb.createMultiBody(
+        baseMass=mass_of(mesh) if dynamic else 0.0,
+        baseCollisionShapeIndex=collision,
+        baseVisualShapeIndex=visual,
+        basePosition=t.tolist(),
+        baseOrientation=q.tolist(),
+        baseInertialFramePosition=[0, 0, 0],
+        physicsClientId=client,
+    )
+    pb.changeDynamics(
+        body,
+        -1,
+        lateralFriction=friction,
+        spinningFriction=0.05,
+        rollingFriction=0.0005,
+        restitution=0.0,
+        physicsClientId=client,
+    )
+    return body
+
+
+def body_pose(client: int, body: int) -> np.ndarray:
+    """(4, 4) world pose of a body's base frame (the mesh's own frame)."""
+    t, q = pb.getBasePositionAndOrientation(body, physicsClientId=client)
+    return pose_from_quat(np.array(q), np.array(t))
+
+
+def set_body_pose(client: int, body: int, X_WO: np.ndarray) -> None:
+    """Move a body to X_WO and stop it."""
+    q, t = pose_to_quat(X_WO)
+    pb.resetBasePositionAndOrientation(body, t.tolist(), q.tolist(), physicsClientId=client)
+    pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)

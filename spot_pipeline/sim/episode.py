@@ -1,0 +1,282 @@
+"""One closed-loop episode: grasp, then observe → X_TS → predict → execute K keyframes → repeat, until
+the end state fires; release, settle, judge."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+from scipy.spatial.transform import Rotation
+
+from spot_pipeline.geometry import invert, make_pose, rotation_distance
+from spot_pipeline.policy.policy import Policy
+from spot_pipeline.sim import grasp as grasping
+from spot_pipeline.sim.bodies import set_body_pose
+from spot_pipeline.sim.checks import Outcome, TaskCheck
+from spot_pipeline.sim.perception import Perception, PerceptionConfig
+from spot_pipeline.sim.scene import Scene
+
+POLICY, REPLAY = "policy", "replay"
+NONE, SLIP, MOVE_TARGET = "none", "slip", "move-target"
+PERTURBATIONS = (NONE, SLIP, MOVE_TARGET)
+TRACKING, PLACING, CONSTRAINT, GRASP = "tracking", "placing", "task-constraint", "grasp"
+
+
+@dataclass
+class EpisodeConfig:
+    """What runs the episode and what goes wrong on purpose."""
+
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    perturbation: str = NONE
+    perturb_at_step: int = 2  # after this many executed keyframes
+    slip_deg: float = 15.0
+    slip_m: float = 0.01
+    target_shift_m: float = 0.03
+    max_steps: int = 25
+    regrasp_m: float = 0.004  # X_SE is re-estimated when the tracked grasp moved more than this
+    regrasp_deg: float = 3.0
+    tracking_error_m: float = 0.02  # an estimate off by more than this while acting is a tracking failure
+    tracking_error_deg: float = 15.0
+    pregrasp_m: float = 0.08
+    retreat_m: float = 0.1
+    settle_s: float = 1.0
+    seed: int = 0
+
+
+@dataclass
+class EpisodeResult:
+    """What happened, for the table and the recordings."""
+
+    outcome: Outcome | None
+    success: bool
+    failure: str | None  # tracking | placing | task-constraint | grasp
+    steps: int
+    end_fired: bool
+    sim_seconds: float
+    grasp_width: float = 0.0
+    true_X_TS: list = field(default_factory=list)  # (4, 4) per control tick while held
+    estimated_X_TS: list = field(default_factory=list)
+    predictions: list = field(default_factory=list)  # (H, 4, 4) source-in-target per policy step
+    max_tracking_error_m: float = 0.0
+    max_tracking_error_deg: float = 0.0
+    slipped: tuple[float, float] = (0.0, 0.0)  # the slip reached (degrees, metres)
+    note: str = ""
+
+
+def _pose_error(X_a: np.ndarray, X_b: np.ndarray) -> tuple[float, float]:
+    return float(np.linalg.norm(X_a[:3, 3] - X_b[:3, 3])), float(
+        np.degrees(rotation_distance(X_a[:3, :3], X_b[:3, :3]))
+    )
+
+
+class Episode:
+    """Runs one episode in a scene; `controller` is a Policy or, for the replay baseline, None."""
+
+    def __init__(self, scene: Scene, check: TaskCheck, policy: Policy | None, config: EpisodeConfig) -> None:
+        self.scene, self.check, self.policy, self.config = scene, check, policy, config
+        self.rng = np.random.default_rng(config.seed)
+        self.result = EpisodeResult(None, False, None, 0, False, 0.0)
+        self.held = False
+        self.log_every = max(round(1 / (15.0 * scene.dt)), 1)
+        self.ticks = 0
+        self.on_frame = None  # optional hook (ticks) for recordings
+        self.X_ES_grasped: np.ndarray | None = None  # true source-in-hand pose after closing, and at release
+        self.X_ES_released: np.ndarray | None = None
+
+    # --- the world advancing ---------------------------------------------------------------------
+
+    def step(self) -> None:
+        self.scene.step()
+        self.perception.tick()
+        self.ticks += 1
+        if self.ticks % self.log_every == 0:
+            if self.held:
+                X_WS_est, X_WT_est = (
+                    self.perception.poses() if self.config.perception.mode == "perception" else (None, None)
+                )
+                self.result.true_X_TS.append(self.scene.X_TS())
+                if X_WS_est is not None:
+                    self.result.estimated_X_TS.append(invert(X_WT_est) @ X_WS_est)
+            if self.on_frame is not None:
+                self.on_frame(self)
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        """Believed (X_WS, X_WT), with the tracking error against the truth kept."""
+        X_WS, X_WT = self.perception.poses()
+        for est, true in ((X_WS, self.scene.X_WS()), (X_WT, self.scene.X_WT())):
+            m, deg = _pose_error(est, true)
+            self.result.max_tracking_error_m = max(self.result.max_tracking_error_m, m)
+            self.result.max_tracking_error_deg = max(self.result.max_tracking_error_deg, deg)
+        return X_WS, X_WT
+
+    # --- phases ----------------------------------------------------------------------------------
+
+    def _grasp(self, X_WS: np.ndarray, grasps: list[grasping.Grasp]) -> grasping.Grasp | None:
+        scene, robot = self.scene, self.scene.robot
+
+        def reachable(X_WE: np.ndarray) -> bool:
+            back = X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m])
+            return all(robot.reach_error(X)[0] < 0.01 and robot.reach_error(X)[1] < 0.1 for X in (X_WE, back))
+
+        table_z = 0.0 if scene.pedestal is None else -1.0  # on a stand, the table is out of the fingers' way
+        chosen = grasping.choose(
+            grasps,
+            X_WS,
+            table_z,
+            scene.assets.source,
+            scene.assets.target,
+            scene.assets.keyframe_paths(),
+            feasible=reachable,
+        )
+        if chosen is None:
+            return None
+        X_WE = X_WS @ chosen.X_SE
+        robot.move_to(X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m]), self.step, scene.dt)
+        robot.move_to(X_WE, self.step, scene.dt)
+        robot.grip(True, self.step, scene.dt)
+        self.held = True
+        self.perception.grasped(True)
+        self.X_ES_grasped = invert(robot.X_WE()) @ scene.X_WS()
+        return chosen
+
+    def _perturb(self, X_SE: np.ndarray) -> None:
+        scene, c = self.scene, self.config
+        if c.perturbation == "slip":
+            self._slip()
+        elif c.perturbation == "move-target":
+            angle = self.rng.uniform(0, 2 * np.pi)
+            shift = make_pose(t=[c.target_shift_m * np.cos(angle), c.target_shift_m * np.sin(angle), 0])
+            set_body_pose(scene.client, scene.target, shift @ scene.X_WT())
+
+    def _slip(self) -> None:
+        """Push the held object until it has turned slip_deg about the fingers' closing axis and sagged
+        slip_m between the pads (along gravity, in their plane): a slip through the friction, not a jump."""
+        scene, c = self.scene, self.config
+        X_WE0, X_WS0 = scene.robot.X_WE(), scene.X_WS()
+        closing = X_WE0[:3, 1]
+        sag = np.array([0.0, 0.0, -1.0]) + closing * closing[2]
+        sag /= max(np.linalg.norm(sag), 1e-9)
+        X_ES0 = invert(X_WE0) @ X_WS0
+        grip, scene.robot.limits.grip_force_n = scene.robot.limits.grip_force_n, 4.0  # a loosened hold
+        joints = scene.robot.joints()
+        for _ in range(int(0.8 / scene.dt)):
+            scene.robot.hold(joints)
+            X_ES = invert(scene.robot.X_WE()) @ scene.X_WS()
+            turned = Rotation.from_matrix(X_ES[:3, :3] @ X_ES0[:3, :3].T).as_rotvec()[1]  # about E's y
+            sagged = float((scene.robot.X_WE()[:3, :3] @ (X_ES[:3, 3] - X_ES0[:3, 3])) @ sag)
+            torque = np.clip(8.0 * (np.radians(c.slip_deg) - turned), -1.5, 1.5)
+            force = np.clip(400.0 * (c.slip_m - sagged), -25.0, 25.0)
+            if abs(np.radians(c.slip_deg) - turned) < np.radians(1) and abs(c.slip_m - sagged) < 0.002:
+                break
+            position = scene.X_WS()[:3, 3]
+            self.result.slipped = (float(np.degrees(turned)), sagged)
+            pb.applyExternalTorque(
+                scene.source, -1, (torque * closing).tolist(), pb.WORLD_FRAME, physicsClientId=scene.client
+            )
+            pb.applyExternalForce(
+                scene.source,
+                -1,
+                (force * sag).tolist(),
+                position.tolist(),
+                pb.WORLD_FRAME,
+                physicsClientId=scene.client,
+            )
+            self.step()
+        scene.robot.limits.grip_force_n = grip
+
+    def run(self, grasps: list[grasping.Grasp], replay_X_TS: np.ndarray | None = None) -> EpisodeResult:
+        """Grasp, act, release, settle and judge. replay_X_TS (K, 4, 4): the replay baseline's keyframes."""
+        scene, c, result = self.scene, self.config, self.result
+        scene.settle(0.3)
+        self.perception = Perception(scene, c.perception, self.rng)
+        start_X_TS = scene.X_TS()
+        X_WS, X_WT = self.observe()
+        chosen = self._grasp(X_WS, grasps)
+        if chosen is None:
+            return self._finish(start_X_TS, GRASP, "no reachable grasp clears the table and the target")
+        result.grasp_width = chosen.width
+        X_WS, X_WT = self.observe()
+        X_SE = invert(X_WS) @ scene.robot.X_WE()
+        X_WT_fixed = X_WT
+        history = [invert(X_WT) @ X_WS]
+        done = False
+        plan = list(replay_X_TS[1:]) if replay_X_TS is not None else None
+        for step in range(c.max_steps):
+            if step == c.perturb_at_step and c.perturbation != "none":
+                first = len(result.true_X_TS)
+                self._perturb(X_SE)
+                self.X_ES_grasped = invert(scene.robot.X_WE()) @ scene.X_WS()  # a slip is no drop
+                self.X_ES_grasped = invert(scene.robot.X_WE()) @ scene.X_WS()  # the slip is no drop
+            X_WS, X_WT = self.observe()
+            if plan is None:
+                X_TS = invert(X_WT) @ X_WS
+                if step:
+                    history.append(X_TS)
+                # The grasp as the tracker now sees it: a slip shows as a change of X_SE.
+                X_SE_seen = invert(X_WS) @ scene.robot.X_WE()
+                m, deg = _pose_error(X_SE_seen, X_SE)
+                if m > c.regrasp_m or deg > c.regrasp_deg:
+                    X_SE = X_SE_seen
+                future, p_end = self.policy.predict(
+                    np.stack(history[-8:]), scene.assets.description, seed=c.seed + step
+                )
+                result.predictions.append(future)
+                if p_end > self.policy.config.end_threshold:
+                    done = True
+                    break
+                goals, X_WT_goal = future[: self.policy.config.execute], X_WT
+            else:
+                if not plan:
+                    done = True
+                    break
+                goals, X_WT_goal = [plan.pop(0)], X_WT_fixed  # open loop: the world as first seen
+            for X_TS_goal in goals:
+                scene.robot.move_to(X_WT_goal @ X_TS_goal @ X_SE, self.step, scene.dt, settle_s=0.1)
+            result.steps += 1
+            if step == c.perturb_at_step and c.perturbation != "none":
+                # The perturbation and the move that answers it are not judged against the constraints:
+                # the frames after it are, so what is left uncorrected (an open-loop replay) still counts.
+                result.true_X_TS = result.true_X_TS[:first]
+        result.end_fired = done
+        self.X_ES_released = invert(scene.robot.X_WE()) @ scene.X_WS()
+        scene.robot.grip(False, self.step, scene.dt, seconds=0.4)
+        self.held = False
+        self.perception.grasped(False)
+        scene.robot.move_to(scene.robot.X_WE() @ make_pose(t=[0, 0, -c.retreat_m]), self.step, scene.dt)
+        scene.settle(c.settle_s, self.step)
+        failure = None
+        if c.perception.mode == "perception" and (
+            result.max_tracking_error_m > c.tracking_error_m
+            or result.max_tracking_error_deg > c.tracking_error_deg
+        ):
+            failure = TRACKING
+        return self._finish(start_X_TS, failure)
+
+    def _finish(self, start_X_TS: np.ndarray, failure: str | None, note: str = "") -> EpisodeResult:
+        result = self.result
+        held = np.array(result.true_X_TS) if result.true_X_TS else np.zeros((0, 4, 4))
+        outcome = self.check.judge(held, self.scene.X_TS(), start_X_TS)
+        result.outcome, result.success, result.note = outcome, outcome.success, note
+        if failure == GRASP:
+            result.success = False
+        if not result.success:
+            if failure is not None:
+                result.failure = failure
+            elif _dropped(self.X_ES_grasped, self.X_ES_released):
+                result.failure = GRASP
+            elif not outcome.constraint_ok:
+                result.failure = CONSTRAINT
+            else:
+                result.failure = PLACING
+        else:
+            result.failure = None
+        result.sim_seconds = self.scene.time
+        return result
+
+
+def _dropped(X_ES_grasped: np.ndarray | None, X_ES_released: np.ndarray | None) -> bool:
+    """Whether the source left the hand between the grasp and the release (it moved 3 cm in the hand)."""
+    if X_ES_grasped is None or X_ES_released is None:
+        return False
+    return bool(np.linalg.norm(X_ES_grasped[:3, 3] - X_ES_released[:3, 3]) > 0.03)

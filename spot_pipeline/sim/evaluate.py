@@ -1,0 +1,275 @@
+"""The evaluation: tasks × methods × modes × perturbations, N episodes each, with paired scenes (episode i
+of every method starts from the same placement), a Markdown and JSON table, a bar chart and recordings."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from spot_pipeline import progress
+from spot_pipeline.errors import InputError
+from spot_pipeline.policy.policy import Policy
+from spot_pipeline.sim import grasp as grasping
+from spot_pipeline.sim.assets import TaskAssets, load_assets
+from spot_pipeline.sim.checks import CheckConfig, TaskCheck
+from spot_pipeline.sim.episode import (
+    CONSTRAINT,
+    GRASP,
+    NONE,
+    PERTURBATIONS,
+    PLACING,
+    TRACKING,
+    Episode,
+    EpisodeConfig,
+    EpisodeResult,
+)
+from spot_pipeline.sim.perception import MODES, PerceptionConfig
+from spot_pipeline.sim.scene import Scene, SceneConfig
+
+SPOT, POINT_TRACKING, REPLAY = "spot", "point-tracking", "replay"
+FAILURES = (TRACKING, PLACING, CONSTRAINT, GRASP)
+
+
+@dataclass
+class EvaluateConfig:
+    """What to run; the manifest's `evaluate:` section sets these."""
+
+    episodes: int = 10
+    seed: int = 0
+    modes: tuple[str, ...] = MODES
+    perturbations: tuple[str, ...] = (NONE, "slip")
+    replay: bool = True  # the open-loop replay baseline (in every mode and perturbation)
+    baseline_perturbations: bool = False  # the point-tracking model under perturbations too
+    noise_m: float = 0.002
+    noise_deg: float = 1.0
+    camera_hz: float = 15.0
+    max_steps: int = 25
+    record: bool = True  # a Rerun recording per episode
+    check: CheckConfig = field(default_factory=CheckConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+
+
+@dataclass(frozen=True)
+class Run:
+    """One cell of the table."""
+
+    task: str
+    method: str
+    mode: str
+    perturbation: str
+
+
+def _runs(config: EvaluateConfig, tasks: list[str], baseline: bool) -> list[Run]:
+    for p in config.perturbations:
+        if p not in PERTURBATIONS:
+            raise InputError(None, f"evaluate: perturbation {p!r} is not one of {', '.join(PERTURBATIONS)}")
+    for m in config.modes:
+        if m not in MODES:
+            raise InputError(None, f"evaluate: mode {m!r} is not one of {', '.join(MODES)}")
+    runs = []
+    for task in tasks:
+        for mode in config.modes:
+            for p in config.perturbations:
+                runs.append(Run(task, SPOT, mode, p))
+                if baseline and (p == NONE or config.baseline_perturbations):
+                    runs.append(Run(task, POINT_TRACKING, mode, p))
+                if config.replay:
+                    runs.append(Run(task, REPLAY, mode, p))
+    return runs
+
+
+def _nearest_demo(assets: TaskAssets, X_TS: np.ndarray) -> np.ndarray:
+    """The keyframes of the demo that started nearest to X_TS."""
+    distances = [np.linalg.norm(X[:3, 3] - X_TS[:3, 3]) for X in assets.starts]
+    return assets.keyframe_paths()[int(np.argmin(distances))]
+
+
+def run_episode(
+    assets: TaskAssets,
+    check: TaskCheck,
+    grasps: list,
+    policy: Policy | None,
+    run: Run,
+    index: int,
+    config: EvaluateConfig,
+    record: Path | None = None,
+) -> EpisodeResult:
+    """One episode of one cell; the scene depends only on (seed, task, index), so cells are paired."""
+    scene_seed = [config.seed, index, sum(map(ord, run.task))]
+    scene = Scene(assets, np.random.default_rng(scene_seed), config.scene)
+    recorder = None
+    try:
+        episode = Episode(
+            scene,
+            check,
+            policy,
+            EpisodeConfig(
+                perception=PerceptionConfig(run.mode, config.noise_m, config.noise_deg, config.camera_hz),
+                perturbation=run.perturbation,
+                max_steps=config.max_steps,
+                seed=config.seed * 1000 + index,
+            ),
+        )
+        if record is not None:
+            from spot_pipeline.sim.record import EpisodeRecorder
+
+            recorder = EpisodeRecorder(record, f"eval/{run.task}/{run.method}-{run.mode}-{run.perturbation}")
+            recorder.start(episode)
+            episode.on_frame = recorder
+        replay = _nearest_demo(assets, scene.X_TS()) if policy is None else None
+        result = episode.run(grasps, replay)
+        if recorder is not None:
+            recorder.finish(episode)
+        return result
+    finally:
+        scene.close()
+
+
+def summarise(results: list[EpisodeResult]) -> dict:
+    """Success, failure shares and constraint figures of one cell."""
+    n = len(results)
+    outcomes = [r.outcome for r in results if r.outcome is not None]
+    return {
+        "episodes": n,
+        "success": round(sum(r.success for r in results) / max(n, 1), 3),
+        "failures": {f: sum(r.failure == f for r in results) for f in FAILURES},
+        "constraint_compliance": round(sum(o.constraint_ok for o in outcomes) / max(len(outcomes), 1), 3),
+        "mean_violation_deg": round(
+            float(np.mean([o.violation_deg for o in outcomes])) if outcomes else 0.0, 2
+        ),
+        "mean_position_error_m": round(
+            float(np.mean([o.position_error_m for o in outcomes])) if outcomes else 0.0, 4
+        ),
+        "end_fired": round(sum(r.end_fired for r in results) / max(n, 1), 3),
+        "mean_steps": round(float(np.mean([r.steps for r in results])) if results else 0.0, 1),
+    }
+
+
+def evaluate(
+    model: Path,
+    out: Path,
+    config: EvaluateConfig | None = None,
+    tasks: list[str] | None = None,
+    datasets: list[Path] | None = None,
+    baseline_model: Path | None = None,
+) -> dict:
+    """Evaluate a trained policy in closed loop; writes out/results.json, results.md, success.png and
+    out/episodes/**.rrd. The datasets default to those the model was trained on."""
+    config = config or EvaluateConfig()
+    policy = Policy.load(model)
+    baseline = Policy.load(baseline_model) if baseline_model is not None else None
+    datasets = [Path(d) for d in (datasets or policy.meta.get("datasets", []))]
+    if not datasets:
+        raise InputError(Path(model), "the model names no dataset: pass --dataset")
+    assets = {a.task: a for folder in datasets for a in load_assets(folder)}
+    names = list(tasks or [t for t in policy.tasks if t in assets])
+    for name in names:
+        if name not in assets:
+            raise InputError(
+                datasets[0], f"no task {name!r} in the datasets (tasks: {', '.join(sorted(assets))})"
+            )
+        if name not in policy.tasks:
+            raise InputError(Path(model), f"the model was not trained on {name!r}")
+    runs = _runs(config, names, baseline is not None)
+    checks = {t: TaskCheck(assets[t], config.check) for t in names}
+    grasps = {t: grasping.candidates(assets[t].source) for t in names}
+    policies = {SPOT: policy, POINT_TRACKING: baseline, REPLAY: None}
+    started = time.perf_counter()
+    cells, seconds = {}, {}
+    jobs = [(run, i) for run in runs for i in range(config.episodes)]
+    for run, i in progress.track(jobs, total=len(jobs), unit="episodes", description="evaluate"):
+        t0 = time.perf_counter()
+        record = (
+            out / "episodes" / run.task / f"{run.method}-{run.mode}-{run.perturbation}-{i:03d}.rrd"
+            if config.record
+            else None
+        )
+        result = run_episode(
+            assets[run.task], checks[run.task], grasps[run.task], policies[run.method], run, i, config, record
+        )
+        cells.setdefault(run, []).append(result)
+        seconds[run] = seconds.get(run, 0.0) + time.perf_counter() - t0
+    table = []
+    for run, results in cells.items():
+        table.append({**dataclasses.asdict(run), **summarise(results), "wall_s": round(seconds[run], 1)})
+    report = {
+        "model": str(model),
+        "baseline_model": str(baseline_model) if baseline_model else None,
+        "datasets": [str(d) for d in datasets],
+        "config": _jsonable(dataclasses.asdict(config)),
+        "tasks": {t: {"check": checks[t].kind, "grasp_candidates": len(grasps[t])} for t in names},
+        "cells": table,
+        "overall": overall(table),
+        "wall_s": round(time.perf_counter() - started, 1),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(report, indent=2))
+    (out / "results.md").write_text(markdown(report))
+    from spot_pipeline.sim.plots import plot_results
+
+    plot_results(out / "success.png", table)
+    return report
+
+
+def overall(table: list[dict]) -> list[dict]:
+    """Per (method, mode, perturbation): the mean over tasks and the worst task."""
+    groups: dict[tuple, list[dict]] = {}
+    for row in table:
+        groups.setdefault((row["method"], row["mode"], row["perturbation"]), []).append(row)
+    return [
+        {
+            "method": m,
+            "mode": mode,
+            "perturbation": p,
+            "mean_success": round(float(np.mean([r["success"] for r in rows])), 3),
+            "worst_task_success": round(float(np.min([r["success"] for r in rows])), 3),
+            "constraint_compliance": round(float(np.mean([r["constraint_compliance"] for r in rows])), 3),
+        }
+        for (m, mode, p), rows in groups.items()
+    ]
+
+
+def markdown(report: dict) -> str:
+    """The report as Markdown tables."""
+    lines = [
+        "# Closed-loop evaluation",
+        "",
+        f"Model `{report['model']}`; {report['config']['episodes']} episodes per cell, seed "
+        f"{report['config']['seed']}; {report['wall_s']} s.",
+        "",
+        "| task | method | mode | perturbation | success | tracking | placing | constraint | grasp "
+        "| compliance | mean violation (°) | position error (cm) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in report["cells"]:
+        f = r["failures"]
+        lines.append(
+            f"| {r['task']} | {r['method']} | {r['mode']} | {r['perturbation']} | {100 * r['success']:.0f}% "
+            f"| {f[TRACKING]} | {f[PLACING]} | {f[CONSTRAINT]} | {f[GRASP]} "
+            f"| {100 * r['constraint_compliance']:.0f}% "
+            f"| {r['mean_violation_deg']:.1f} | {100 * r['mean_position_error_m']:.1f} |"
+        )
+    lines += [
+        "",
+        "| method | mode | perturbation | mean success | worst task | compliance |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in report["overall"]:
+        lines.append(
+            f"| {r['method']} | {r['mode']} | {r['perturbation']} | {100 * r['mean_success']:.0f}% "
+            f"| {100 * r['worst_task_success']:.0f}% | {100 * r['constraint_compliance']:.0f}% |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    return value

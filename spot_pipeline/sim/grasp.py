@@ -1,0 +1,165 @@
+"""Grasps for the Panda gripper from the source mesh alone: antipodal point pairs within the gripper's
+opening, every approach around the closing axis, kept when the hand clears the object, the table and,
+along the demonstrations, the target."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from spot_pipeline.geometry import invert, make_pose, transform_points
+
+# The gripper in its grasp frame E (z out of the fingers, fingers closing along y), from the
+# pybullet_data Panda: finger pads 2.4 cm wide and 6 cm long ending 1.1 cm past E, the hand behind.
+FINGER_HALF_X = 0.012
+FINGER_Z = (-0.05, 0.011)
+FINGER_THICKNESS = 0.02
+OPEN_HALF_WIDTH = 0.04
+HAND_HALF = (0.032, 0.105)
+HAND_Z = (-0.135, -0.05)
+
+
+@dataclass
+class GraspConfig:
+    """How many pairs to try and what a pair must satisfy."""
+
+    samples: int = 1500
+    min_width_m: float = 0.003
+    max_width_m: float = 0.07
+    antipodal_deg: float = 15.0
+    approaches: int = 12  # approach directions tried around each closing axis
+    clearance_m: float = 0.003  # the hand keeps this far from surfaces it does not hold
+    table_clearance_m: float = 0.006
+
+
+@dataclass
+class Grasp:
+    """A gripper pose in the source frame and the opening it closes on."""
+
+    X_SE: np.ndarray  # (4, 4)
+    width: float
+    score: float = 0.0
+
+
+def _gripper_hits(points_E: np.ndarray, half_width: float, clearance: float, open_fingers: bool) -> bool:
+    """Whether any of the points (N, 3), in the grasp frame, lies inside the hand or a finger."""
+    x, y, z = points_E[:, 0], np.abs(points_E[:, 1]), points_E[:, 2]
+    hand = (np.abs(x) < HAND_HALF[0] + clearance) & (y < HAND_HALF[1] + clearance)
+    hand &= (z > HAND_Z[0] - clearance) & (z < HAND_Z[1] + clearance)
+    # Open fingers sweep everything between the opening and the held surfaces as they close.
+    inner = half_width + clearance
+    outer = (OPEN_HALF_WIDTH if open_fingers else inner) + FINGER_THICKNESS + clearance
+    finger = (np.abs(x) < FINGER_HALF_X + clearance) & (z > FINGER_Z[0]) & (z < FINGER_Z[1] + clearance)
+    finger &= (y > inner) & (y < outer)
+    return bool((hand | finger).any())
+
+
+def gripper_corners(half_width: float = OPEN_HALF_WIDTH) -> np.ndarray:
+    """(16, 3) corners of the hand and finger boxes in the grasp frame."""
+    boxes = [
+        ((-HAND_HALF[0], HAND_HALF[0]), (-HAND_HALF[1], HAND_HALF[1]), HAND_Z),
+        (
+            (-FINGER_HALF_X, FINGER_HALF_X),
+            (-half_width - FINGER_THICKNESS, half_width + FINGER_THICKNESS),
+            FINGER_Z,
+        ),
+    ]
+    return np.array([[x, y, z] for bx, by, bz in boxes for x in bx for y in by for z in bz])
+
+
+def _frame(centre: np.ndarray, closing: np.ndarray, approach: np.ndarray) -> np.ndarray:
+    y = closing / np.linalg.norm(closing)
+    z = approach - y * (approach @ y)
+    z /= np.linalg.norm(z)
+    return make_pose(np.stack([np.cross(y, z), y, z], axis=1), centre)
+
+
+def candidates(mesh: trimesh.Trimesh, config: GraspConfig | None = None, seed: int = 0) -> list[Grasp]:
+    """Antipodal grasps on the mesh that clear the mesh itself, every approach around each pair."""
+    config = config or GraspConfig()
+    points, faces = trimesh.sample.sample_surface(mesh, config.samples, seed=seed)
+    normals = mesh.face_normals[faces]
+    origins = points - normals * 1e-4
+    hits, rays, hit_faces = mesh.ray.intersects_location(origins, -normals, multiple_hits=False)
+    surface, _ = trimesh.sample.sample_surface_even(mesh, 4000, seed=seed)
+    tree = cKDTree(surface)
+    reach = np.linalg.norm([HAND_HALF[1], HAND_Z[0]])
+    cos_min = np.cos(np.radians(config.antipodal_deg))
+    out = []
+    for hit, ray, face in zip(hits, rays, hit_faces, strict=True):
+        p, n = points[ray], normals[ray]
+        width = float(np.linalg.norm(hit - p))
+        if not config.min_width_m <= width <= config.max_width_m or mesh.face_normals[face] @ n > -cos_min:
+            continue
+        centre = (p + hit) / 2
+        near = surface[tree.query_ball_point(centre, reach)]
+        base = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+        for angle in np.linspace(0, 2 * np.pi, config.approaches, endpoint=False):
+            approach = np.cos(angle) * base + np.sin(angle) * np.cross(n, base)
+            X_SE = _frame(centre, -n, approach)
+            near_E = transform_points(invert(X_SE), near)
+            pinched = np.abs(near_E[:, 1]) <= width / 2 + config.clearance_m
+            if _gripper_hits(near_E[~pinched], width / 2, config.clearance_m, open_fingers=True):
+                continue
+            out.append(Grasp(X_SE, width))
+    return out
+
+
+def choose(
+    grasps: list[Grasp],
+    X_WS: np.ndarray,
+    table_z: float,
+    source: trimesh.Trimesh,
+    target: trimesh.Trimesh,
+    paths_X_TS: list[np.ndarray],
+    config: GraspConfig | None = None,
+    feasible=None,
+    limit: int = 60,
+) -> Grasp | None:
+    """The best grasp for the source resting at X_WS: approached from above where possible, near the
+    centre of mass, clear of the table, and clear of the target along every demonstrated path
+    (paths_X_TS: per demo (K, 4, 4) source-in-target keyframes). `feasible(X_WE)` may veto (reach)."""
+    config = config or GraspConfig()
+    if not grasps:
+        return None
+    down = np.array([0.0, 0.0, -1.0])
+    centre_S = source.center_mass if source.is_watertight else source.bounds.mean(axis=0)
+    size = float(np.linalg.norm(source.extents))
+    corners = gripper_corners()
+    scored = []
+    for g in grasps:
+        X_WE = X_WS @ g.X_SE
+        if transform_points(X_WE, corners)[:, 2].min() < table_z + config.table_clearance_m:
+            continue
+        top_down = float(X_WE[:3, 2] @ down)
+        lever = float(np.linalg.norm((g.X_SE[:3, 3] - centre_S)[:2])) / size
+        # Thin walls pinch badly: the finger pads meet them along a line and the object pivots.
+        grip = min(g.width, 0.02) / 0.02
+        scored.append((2.0 * top_down - lever + 1.5 * grip, g))
+    scored.sort(key=lambda s: -s[0])
+    target_points, _ = trimesh.sample.sample_surface_even(target, 20000, seed=1)
+    tree = cKDTree(target_points)
+    target_floor = float(target.bounds[0, 2])
+    reach = np.linalg.norm([HAND_HALF[1], HAND_Z[0]])
+    for score, g in scored[:limit]:
+        clear = True
+        for X_TS in paths_X_TS:
+            for X in X_TS:
+                X_TE = X @ g.X_SE
+                if transform_points(X_TE, corners)[:, 2].min() < target_floor + config.table_clearance_m:
+                    clear = False
+                    break
+                near = target_points[tree.query_ball_point(X_TE[:3, 3], reach)]
+                if len(near) and _gripper_hits(
+                    transform_points(invert(X_TE), near), g.width / 2, config.clearance_m, open_fingers=False
+                ):
+                    clear = False
+                    break
+            if not clear:
+                break
+        if clear and (feasible is None or feasible(X_WS @ g.X_SE)):
+            return Grasp(g.X_SE, g.width, score)
+    return None

@@ -1,0 +1,111 @@
+"""Object poses in the loop: the project's own tracker on the simulated camera (`perception`), or the
+simulator's poses with added noise (`oracle`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from spot_pipeline.geometry import invert, make_pose
+from spot_pipeline.sim.camera import Frame
+from spot_pipeline.sim.scene import Scene
+from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.register import RegisterConfig, register
+from spot_pipeline.tracking.tracker import LOST, ObjectTracker, TrackConfig
+
+ORACLE, PERCEPTION = "oracle", "perception"
+MODES = (ORACLE, PERCEPTION)
+
+
+@dataclass
+class PerceptionConfig:
+    """How poses are observed."""
+
+    mode: str = ORACLE
+    noise_m: float = 0.002  # oracle: σ of the position noise
+    noise_deg: float = 1.0  # oracle: σ of the rotation noise
+    camera_hz: float = 15.0  # perception: frames per second rendered and tracked
+
+
+def _noisy(X: np.ndarray, rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> np.ndarray:
+    turn = Rotation.from_rotvec(rng.normal(0, np.radians(sigma_deg), 3)).as_matrix()
+    return make_pose(turn @ X[:3, :3], X[:3, 3] + rng.normal(0, sigma_m, 3))
+
+
+class Perception:
+    """The latest estimate of the source and target world poses; `tick` is called every physics step."""
+
+    def __init__(self, scene: Scene, config: PerceptionConfig, rng: np.random.Generator) -> None:
+        self.scene, self.config, self.rng = scene, config, rng
+        self.every = max(round(1.0 / (config.camera_hz * scene.dt)), 1)
+        self.ticks = 0
+        self.frame: Frame | None = None
+        self.lost_frames = 0
+        self.frames = 0
+        self.trackers: dict[str, ObjectTracker] = {}
+        self.X_ES: np.ndarray | None = None  # the held source in the gripper frame, as last tracked
+        if config.mode == PERCEPTION:
+            self._register()
+
+    def _register(self) -> None:
+        """Register both objects in the first frame from the camera's segmentation (the stand-in for the
+        segment stage's masks)."""
+        scene = self.scene
+        self.frame = frame = scene.camera.render(self.rng)
+        bodies = {
+            "source": (scene.source, scene.assets.source),
+            "target": (scene.target, scene.assets.target),
+        }
+        config = RegisterConfig(subdivisions=1, in_plane=12, cells=32, refine_best=8)
+        for role, (body, mesh) in bodies.items():
+            obj = TrackedObject(role, mesh)
+            mask = frame.segmentation == body
+            found = register(Observation(frame.depth, frame.K, frame.rgb, mask), obj, config)
+            X_WO = frame.X_WC @ found.X_CO if found is not None else getattr(scene, f"X_W{role[0].upper()}")()
+            self.trackers[role] = ObjectTracker(obj, X_WO, TrackConfig(register=config))
+        self.estimates = {role: t.history[-1] for role, t in self.trackers.items()}
+
+    def tick(self) -> None:
+        """After a physics step: render and track when a camera frame is due."""
+        self.ticks += 1
+        if self.config.mode != PERCEPTION or self.ticks % self.every:
+            return
+        self.frame = frame = self.scene.camera.render(self.rng)
+        # The robot knows where its own arm is (its joints and model): its pixels are a known occluder,
+        # as another tracked object is in the track stage.
+        arm = frame.segmentation == self.scene.robot.body
+        occluder = np.where(arm, frame.depth, 0.0).astype(np.float32) if arm.any() else None
+        obs = Observation(frame.depth, frame.K, frame.rgb, occluder=occluder)
+        self.frames += 1
+        X_WE = self.scene.robot.X_WE()
+        for role, tracker in self.trackers.items():
+            step = tracker.step(obs, frame.X_WC)
+            self.lost_frames += step.status == LOST
+            if role == "source" and self.X_ES is not None:
+                if step.status == LOST:
+                    # Held and out of sight: it moves with the hand, so the hand says where to look.
+                    tracker.history = [X_WE @ self.X_ES]
+                    self.estimates[role] = tracker.history[-1]
+                    continue
+                if step.confidence >= tracker.config.recover:
+                    self.X_ES = invert(X_WE) @ step.X_WO
+            self.estimates[role] = step.X_WO
+
+    def grasped(self, held: bool) -> None:
+        """The gripper closed on the source (or let it go): from now its pose predicts the source's."""
+        if held and self.config.mode == PERCEPTION:
+            self.X_ES = invert(self.scene.robot.X_WE()) @ self.estimates["source"]
+        else:
+            self.X_ES = None
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """(X_WS, X_WT) as the robot believes them now."""
+        if self.config.mode == PERCEPTION:
+            return self.estimates["source"], self.estimates["target"]
+        c = self.config
+        return (
+            _noisy(self.scene.X_WS(), self.rng, c.noise_m, c.noise_deg),
+            _noisy(self.scene.X_WT(), self.rng, c.noise_m, c.noise_deg),
+        )

@@ -1,0 +1,167 @@
+"""The Franka Panda of pybullet_data: IK within joint limits, speed-limited motion, the gripper."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+
+from spot_pipeline.geometry import interpolate, pose_from_quat, pose_to_quat, rotation_distance
+
+ARM = tuple(range(7))
+FINGERS = (9, 10)
+GRASP_LINK = 11  # panda_grasptarget: z out of the fingers, the fingers closing along y
+REST = np.array([0.0, -0.5, 0.0, -2.2, 0.0, 1.7, 0.785])
+FINGER_MAX_M = 0.04  # each finger: the gripper opens to 8 cm
+
+
+@dataclass
+class MotionLimits:
+    """How fast the gripper moves through Cartesian space and how hard the joints push."""
+
+    speed_m_s: float = 0.2
+    turn_rad_s: float = 0.6
+    joint_speed_rad_s: float = 1.5
+    arm_force_n: float = 240.0
+    grip_force_n: float = 60.0
+
+
+class Panda:
+    """A fixed-base Panda at X_WB; `step` advances the world (the caller's, so cameras can watch)."""
+
+    def __init__(self, client: int, X_WB: np.ndarray, limits: MotionLimits | None = None) -> None:
+        self.client, self.limits = client, limits or MotionLimits()
+        q, t = pose_to_quat(X_WB)
+        self.body = pb.loadURDF(
+            str(pybullet_data.getDataPath() + "/franka_panda/panda.urdf"),
+            t.tolist(),
+            q.tolist(),
+            useFixedBase=True,
+            flags=pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT,
+            physicsClientId=client,
+        )
+        info = [pb.getJointInfo(self.body, j, physicsClientId=client) for j in ARM]
+        self.lower = np.array([i[8] for i in info])
+        self.upper = np.array([i[9] for i in info])
+        for j, q0 in zip(ARM, REST, strict=True):
+            pb.resetJointState(self.body, j, q0, physicsClientId=client)
+        for j in FINGERS:
+            pb.resetJointState(self.body, j, FINGER_MAX_M, physicsClientId=client)
+            pb.changeDynamics(
+                self.body,
+                j,
+                lateralFriction=1.5,
+                spinningFriction=0.1,
+                frictionAnchor=True,
+                physicsClientId=client,
+            )
+        self.finger_target = FINGER_MAX_M
+        self.hold(self.joints())
+
+    # --- state -----------------------------------------------------------------------------------
+
+    def joints(self) -> np.ndarray:
+        """(7,) arm joint angles."""
+        return np.array([s[0] for s in pb.getJointStates(self.body, ARM, physicsClientId=self.client)])
+
+    def X_WE(self) -> np.ndarray:
+        """(4, 4) the gripper frame (between the fingertips) in the world."""
+        state = pb.getLinkState(
+            self.body, GRASP_LINK, computeForwardKinematics=True, physicsClientId=self.client
+        )
+        return pose_from_quat(np.array(state[5]), np.array(state[4]))
+
+    def opening(self) -> float:
+        """Distance between the fingers (m)."""
+        return float(sum(s[0] for s in pb.getJointStates(self.body, FINGERS, physicsClientId=self.client)))
+
+    # --- kinematics ------------------------------------------------------------------------------
+
+    def ik(self, X_WE: np.ndarray, iterations: int = 60) -> np.ndarray:
+        """(7,) joint angles within limits for a gripper pose, solved from the current ones."""
+        q, t = pose_to_quat(X_WE)
+        solution = pb.calculateInverseKinematics(
+            self.body,
+            GRASP_LINK,
+            t.tolist(),
+            q.tolist(),
+            lowerLimits=self.lower.tolist(),
+            upperLimits=self.upper.tolist(),
+            jointRanges=(self.upper - self.lower).tolist(),
+            restPoses=self.joints().tolist(),
+            maxNumIterations=iterations,
+            residualThreshold=1e-5,
+            physicsClientId=self.client,
+        )
+        return np.clip(np.array(solution[:7]), self.lower, self.upper)
+
+    def reach_error(self, X_WE: np.ndarray) -> tuple[float, float]:
+        """By how much (m, rad) the IK solution misses a gripper pose. Moves the joints there and back, so
+        it is for planning between physics steps, not during them."""
+        saved = self.joints()
+        for _ in range(3):  # from its own solution the IK gets closer
+            joints = self.ik(X_WE, iterations=100)
+            self.set_joints(joints)
+        reached = self.X_WE()
+        self.set_joints(saved)
+        miss_m = float(np.linalg.norm(reached[:3, 3] - X_WE[:3, 3]))
+        return miss_m, float(rotation_distance(reached[:3, :3], X_WE[:3, :3]))
+
+    def set_joints(self, joints: np.ndarray) -> None:
+        """Put the arm at these joint angles at once (no physics)."""
+        for j, value in zip(ARM, joints, strict=True):
+            pb.resetJointState(self.body, j, float(value), physicsClientId=self.client)
+
+    # --- control ---------------------------------------------------------------------------------
+
+    def hold(self, joints: np.ndarray) -> None:
+        """Drive the arm towards these joint angles, speed- and force-limited, and the fingers to theirs."""
+        for j, value in zip(ARM, joints, strict=True):
+            pb.setJointMotorControl2(
+                self.body,
+                j,
+                pb.POSITION_CONTROL,
+                targetPosition=float(value),
+                force=self.limits.arm_force_n,
+                maxVelocity=self.limits.joint_speed_rad_s,
+                physicsClientId=self.client,
+            )
+        for j in FINGERS:
+            pb.setJointMotorControl2(
+                self.body,
+                j,
+                pb.POSITION_CONTROL,
+                targetPosition=self.finger_target,
+                force=self.limits.grip_force_n,
+                maxVelocity=0.1,
+                physicsClientId=self.client,
+            )
+
+    def move_to(self, X_WE: np.ndarray, step: Callable[[], None], dt: float, settle_s: float = 0.15) -> float:
+        """Go to a gripper pose along the straight, slerped path at the speed limits; each control tick
+        solves the IK of the next waypoint. Returns how far (m) the gripper ended from the goal."""
+        start = self.X_WE()
+        distance = float(np.linalg.norm(X_WE[:3, 3] - start[:3, 3]))
+        turn = float(rotation_distance(X_WE[:3, :3], start[:3, :3]))
+        duration = max(distance / self.limits.speed_m_s, turn / self.limits.turn_rad_s, 2 * dt)
+        ticks = int(np.ceil(duration / dt))
+        for i in range(1, ticks + 1):
+            joints = self.ik(interpolate(start, X_WE, i / ticks))
+            self.hold(joints)
+            step()
+        for _ in range(int(settle_s / dt)):
+            joints = self.ik(X_WE)
+            self.hold(joints)
+            step()
+        return float(np.linalg.norm(self.X_WE()[:3, 3] - X_WE[:3, 3]))
+
+    def grip(self, closed: bool, step: Callable[[], None], dt: float, seconds: float = 0.6) -> None:
+        """Close the fingers (they stop where the object stops them) or open them fully."""
+        self.finger_target = 0.0 if closed else FINGER_MAX_M
+        joints = self.joints()
+        for _ in range(int(seconds / dt)):
+            self.hold(joints)
+            step()

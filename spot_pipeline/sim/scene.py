@@ -1,0 +1,184 @@
+"""One task's scene: a table, the target standing on it, the source beside it, a Panda and a camera."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+from scipy.spatial.transform import Rotation
+
+from spot_pipeline.geometry import invert, make_pose, transform_points
+from spot_pipeline.sim.assets import TaskAssets
+from spot_pipeline.sim.bodies import add_object, body_pose
+from spot_pipeline.sim.camera import CameraConfig, SimCamera, look_at
+from spot_pipeline.sim.quiet import quiet_stdout
+from spot_pipeline.sim.robot import MotionLimits, Panda
+
+TABLE_HALF = (0.8, 0.8, 0.02)
+
+
+@dataclass
+class SceneConfig:
+    """Physics, placement randomisation, robot and camera placement."""
+
+    time_step: float = 1 / 240
+    table_friction: float = 0.8
+    object_friction: float = 1.0
+    robot_distance_m: float = 0.5  # from the robot's base to the middle of the two objects
+    placement_turn_rad: float = 0.3  # the source's start is turned about the target by up to this
+    placement_shift_m: float = 0.02  # and moved by up to this
+    source_yaw_rad: float = 0.3  # and turned about its own up axis by up to this
+    camera_distance_m: float = 0.65
+    camera_azimuth_deg: float = 60.0  # from straight opposite the robot towards the source–target line
+    camera_elevation_deg: float = 45.0
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    limits: MotionLimits = field(default_factory=MotionLimits)
+
+
+def upright(up_O: np.ndarray) -> np.ndarray:
+    """(3, 3) a rotation taking the object-frame direction up_O to world +z."""
+    rotation, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up_O])
+    return rotation.as_matrix()
+
+
+def _yaw(angle: float) -> np.ndarray:
+    return Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
+
+
+class Scene:
+    """A PyBullet world (DIRECT mode) holding the task; table top at z = 0."""
+
+    def __init__(
+        self,
+        assets: TaskAssets,
+        rng: np.random.Generator,
+        config: SceneConfig | None = None,
+        asset_dir: Path | None = None,
+        pedestal_m: float = 0.0,
+    ) -> None:
+        self.assets, self.config = assets, config or SceneConfig()
+        self.client = pb.connect(pb.DIRECT)
+        self.dt = self.config.time_step
+        self.time = 0.0
+        pb.setGravity(0, 0, -9.81, physicsClientId=self.client)
+        pb.setTimeStep(self.dt, physicsClientId=self.client)
+        pb.setPhysicsEngineParameter(numSolverIterations=80, physicsClientId=self.client)
+        asset_dir = asset_dir or Path.home() / ".cache" / "spot-pipeline" / "sim"
+        self.table = self._box(TABLE_HALF, [0.0, 0.0, -TABLE_HALF[2]], [0.62, 0.52, 0.42, 1.0])
+
+        # The target stands as it stood in the demos (its up direction to +z), turned at random.
+        R_WT = _yaw(rng.uniform(-np.pi, np.pi)) @ upright(assets.up_T)
+        X_WT = make_pose(R_WT)
+        X_WT[2, 3] = -transform_points(X_WT, assets.target.vertices)[:, 2].min()
+        # The source starts where a demo's source started, relative to the target, jittered.
+        X_TS0 = assets.starts[rng.integers(len(assets.starts))]
+        up_T = assets.up_T
+        turn = make_pose(
+            Rotation.from_rotvec(up_T * rng.uniform(-1, 1) * self.config.placement_turn_rad).as_matrix()
+        )
+        shift = rng.uniform(-1, 1, 3) * self.config.placement_shift_m
+        shift -= up_T * (shift @ up_T)
+        X_TS = turn @ make_pose(t=shift) @ X_TS0
+        up_S = X_TS[:3, :3].T @ up_T
+        spin = Rotation.from_rotvec(up_S * rng.uniform(-1, 1) * self.config.source_yaw_rad).as_matrix()
+        X_TS[:3, :3] = X_TS[:3, :3] @ spin
+        X_WS = X_WT @ X_TS
+        X_WS[2, 3] += pedestal_m - transform_points(X_WS, assets.source.vertices)[:, 2].min() + 0.002
+        self.pedestal = None
+        if pedestal_m > 0:
+            lo, hi = assets.source.bounds
+            radius = 0.3 * float(np.min((hi - lo)[:2]))
+            centre = transform_points(X_WS, assets.source.vertices).mean(axis=0)
+            self.pedestal = self._cylinder(radius, pedestal_m, [centre[0], centre[1], pedestal_m / 2])
+        with quiet_stdout():
+            self.target = add_object(self.client, assets.target, X_WT, asset_dir, dynamic=False)
+            self.source = add_object(
+                self.client,
+                assets.source,
+                X_WS,
+                asset_dir,
+                dynamic=True,
+                friction=self.config.object_friction,
+            )
+        pb.changeDynamics(
+            self.target, -1, lateralFriction=self.config.object_friction, physicsClientId=self.client
+        )
+
+        # The robot faces the middle of the two objects from the side away from the camera.
+        middle = (X_WS[:3, 3] + X_WT[:3, 3]) / 2
+        middle[2] = 0.0
+        across = X_WS[:3, 3] - X_WT[:3, 3]
+        across[2] = 0.0
+        across /= max(np.linalg.norm(across), 1e-9)
+        side = np.cross([0.0, 0.0, 1.0], across)
+        if rng.random() < 0.5:
+            side = -side
+        base = middle - side * self.config.robot_distance_m
+        X_WB = make_pose(_yaw(np.arctan2(side[1], side[0])), base)
+        self.robot = Panda(self.client, X_WB, self.config.limits)
+
+        elevation = np.radians(self.config.camera_elevation_deg)
+        azimuth = np.radians(self.config.camera_azimuth_deg)
+        view = np.cos(azimuth) * side + np.sin(azimuth) * across
+        eye = middle + self.config.camera_distance_m * (view * np.cos(elevation) + [0, 0, np.sin(elevation)])
+        self.camera = SimCamera(self.client, look_at(eye, middle + [0, 0, 0.06]), self.config.camera)
+
+    def _box(self, half, position, rgba) -> int:
+        c = self.client
+        body = pb.createMultiBody(
+            0,
+            pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c),
+            pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=c),
+            basePosition=position,
+            physicsClientId=c,
+        )
+        pb.changeDynamics(body, -1, lateralFriction=self.config.table_friction, physicsClientId=c)
+        return body
+
+    def _cylinder(self, radius: float, height: float, position) -> int:
+        c = self.client
+        body = pb.createMultiBody(
+            0,
+            pb.createCollisionShape(pb.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=c),
+            pb.createVisualShape(
+                pb.GEOM_CYLINDER,
+                radius=radius,
+                length=height,
+                rgbaColor=[0.3, 0.3, 0.3, 1],
+                physicsClientId=c,
+            ),
+            basePosition=position,
+            physicsClientId=c,
+        )
+        pb.changeDynamics(body, -1, lateralFriction=self.config.table_friction, physicsClientId=c)
+        return body
+
+    def step(self) -> None:
+        """Advance the physics by one time step."""
+        pb.stepSimulation(physicsClientId=self.client)
+        self.time += self.dt
+
+    def settle(self, seconds: float, step=None) -> None:
+        """Let the world come to rest, the robot holding its joints."""
+        joints = self.robot.joints()
+        for _ in range(int(seconds / self.dt)):
+            self.robot.hold(joints)
+            (step or self.step)()
+
+    def X_WS(self) -> np.ndarray:
+        """True source pose."""
+        return body_pose(self.client, self.source)
+
+    def X_WT(self) -> np.ndarray:
+        """True target pose."""
+        return body_pose(self.client, self.target)
+
+    def X_TS(self) -> np.ndarray:
+        """True source-in-target pose."""
+        return invert(self.X_WT()) @ self.X_WS()
+
+    def close(self) -> None:
+        """Disconnect the physics client."""
+        pb.disconnect(physicsClientId=self.client)

@@ -1,0 +1,114 @@
+"""The closed-loop simulation: grasps against the mesh, success predicates against the demos, and the
+Panda placing the mug in PyBullet by replaying a demo and under a trained policy, a slip included."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from policy_fixtures import synthetic_demos
+
+from spot_pipeline.geometry import invert, make_pose, transform_points
+from spot_pipeline.policy.data import Symmetry
+from spot_pipeline.sim import grasp as grasping
+from spot_pipeline.sim.assets import TaskAssets
+from spot_pipeline.sim.checks import PLACE, POUR, TaskCheck
+from spot_pipeline.sim.evaluate import REPLAY, SPOT, EvaluateConfig, Run, run_episode
+from spot_pipeline.synth.tasks import TASKS, task_objects
+
+
+def assets_of(task: str, demos) -> TaskAssets:
+    """A task's generator meshes and demos, as load_assets reads them from an exported dataset."""
+    spec = TASKS[task]
+    source, target = task_objects(spec)
+    symmetry = Symmetry(target_z=target.symmetric_about_z, source_z=source.symmetric_about_z)
+    return TaskAssets(
+        task,
+        spec.description,
+        spec.source,
+        spec.target,
+        source.mesh,
+        target.mesh,
+        demos,
+        np.array([0, 0, 1.0]),
+        symmetry,
+    )
+
+
+@pytest.fixture(scope="module")
+def mug() -> TaskAssets:
+    return assets_of("mug-on-coaster", synthetic_demos("mug-on-coaster", 6, seed=4))
+
+
+@pytest.fixture(scope="module")
+def mug_grasps(mug) -> list:
+    return grasping.candidates(mug.source, grasping.GraspConfig(samples=500))
+
+
+def test_grasps_pinch_the_mesh_between_the_fingers(mug, mug_grasps):
+    assert len(mug_grasps) >= 5
+    for g in mug_grasps:
+        closing = g.X_SE[:3, 1]
+        contacts = g.X_SE[:3, 3] + np.outer([-g.width / 2, g.width / 2], closing)
+        _, distance, _ = mug.source.nearest.on_surface(contacts)
+        assert distance.max() < 1e-3  # both fingertips land on the surface
+        assert 0.003 <= g.width <= 0.07
+        points = transform_points(invert(g.X_SE), mug.source.vertices)
+        hand = (np.abs(points[:, 0]) < 0.03) & (np.abs(points[:, 1]) < 0.1) & (points[:, 2] < -0.055)
+        assert not hand.any()  # nothing of the mug inside the hand behind the fingers
+
+
+def test_checks_accept_the_demos_ends_and_reject_misses(mug):
+    check = TaskCheck(mug)
+    assert check.kind == PLACE and check.allowed_tilt < 20
+    demo = mug.demos[0]
+    assert check.judge(demo.X_TS, demo.X_TS[-1], demo.X_TS[0]).success
+    missed = make_pose(t=[0.03, 0, 0]) @ demo.X_TS[-1]
+    outcome = check.judge(demo.X_TS, missed, demo.X_TS[0])
+    assert not outcome.placed and outcome.position_error_m == pytest.approx(0.03, abs=0.01)
+    tilted = demo.X_TS.copy()
+    tilted[len(tilted) // 2, :3, :3] = (
+        tilted[len(tilted) // 2, :3, :3] @ make_pose(np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]]))[:3, :3]
+    )  # 90° about x mid-carry
+    spilled = check.judge(tilted, demo.X_TS[-1], demo.X_TS[0])
+    assert not spilled.constraint_ok and spilled.violation_deg > 60
+
+
+def test_a_pour_is_told_by_its_tilt_and_its_spout_found():
+    pour = assets_of("pour-water", synthetic_demos("pour-water", 3, seed=1))
+    check = TaskCheck(pour)
+    assert check.kind == POUR
+    tip = task_objects(TASKS["pour-water"])[0].points["spout_tip"]
+    assert np.linalg.norm(check.spout_S - tip) < 0.02
+
+
+CONFIG = EvaluateConfig(episodes=1, modes=("oracle",), perturbations=("none",), record=False)
+
+
+def test_replaying_a_demo_places_the_mug(mug, mug_grasps):
+    result = run_episode(
+        mug, TaskCheck(mug), mug_grasps, None, Run("mug-on-coaster", REPLAY, "oracle", "none"), 0, CONFIG
+    )
+    assert result.success, result
+    assert result.outcome.position_error_m < 0.02 and result.outcome.final_tilt_deg < 5
+
+
+def test_the_policy_places_the_mug_in_closed_loop(mug, mug_grasps, mug_policy):
+    policy, _, _ = mug_policy
+    run = Run("mug-on-coaster", SPOT, "oracle", "none")
+    result = run_episode(mug, TaskCheck(mug), mug_grasps, policy, run, 1, CONFIG)
+    assert result.success and result.end_fired, (result.outcome, result.failure)
+    assert result.outcome.position_error_m < 0.02 and result.steps >= 3
+    assert len(result.predictions) == result.steps + 1  # the last prediction fired the end state
+
+
+def test_evaluate_names_a_missing_model(tmp_path):
+    done = subprocess.run(
+        [sys.executable, "-m", "spot_pipeline", "evaluate", str(tmp_path / "nothing")],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2 and done.stderr.strip().count("\n") == 0
+    assert str(tmp_path / "nothing") in done.stderr
