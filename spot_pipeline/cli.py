@@ -341,7 +341,7 @@ def _numbers(text: str | None, option: str, count: int) -> tuple[float, ...] | N
     return values
 
 
-BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track", "export", "train")
+BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track", "export", "train", "evaluate")
 
 
 @app.command()
@@ -383,6 +383,11 @@ def bench(
 
         result = bench_export()
         Console(stderr=True).print(export_table(result))
+    elif name == "evaluate":
+        from spot_pipeline.bench.evaluate import WORKDIR, bench_evaluate
+
+        result = bench_evaluate()
+        Console(stderr=True).print((WORKDIR / "eval" / "results.md").read_text())
     else:
         from spot_pipeline.bench.train import bench_train
         from spot_pipeline.bench.train import table as train_table

@@ -64,10 +64,13 @@ class EpisodeResult:
     note: str = ""
 
 
-def _pose_error(X_a: np.ndarray, X_b: np.ndarray) -> tuple[float, float]:
-    return float(np.linalg.norm(X_a[:3, 3] - X_b[:3, 3])), float(
-        np.degrees(rotation_distance(X_a[:3, :3], X_b[:3, :3]))
-    )
+def _pose_error(X_a: np.ndarray, X_b: np.ndarray, symmetric_z: bool = False) -> tuple[float, float]:
+    """(m, degrees) between two poses; for an object symmetric about its z axis, only that axis counts."""
+    if symmetric_z:
+        angle = np.arccos(np.clip(X_a[:3, 2] @ X_b[:3, 2], -1.0, 1.0))
+    else:
+        angle = rotation_distance(X_a[:3, :3], X_b[:3, :3])
+    return float(np.linalg.norm(X_a[:3, 3] - X_b[:3, 3])), float(np.degrees(angle))
 
 
 class Episode:
@@ -104,8 +107,10 @@ class Episode:
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
         """Believed (X_WS, X_WT), with the tracking error against the truth kept."""
         X_WS, X_WT = self.perception.poses()
-        for est, true in ((X_WS, self.scene.X_WS()), (X_WT, self.scene.X_WT())):
-            m, deg = _pose_error(est, true)
+        symmetry = self.scene.assets.symmetry
+        pairs = ((X_WS, self.scene.X_WS(), symmetry.source_z), (X_WT, self.scene.X_WT(), symmetry.target_z))
+        for est, true, symmetric in pairs:
+            m, deg = _pose_error(est, true, symmetric)
             self.result.max_tracking_error_m = max(self.result.max_tracking_error_m, m)
             self.result.max_tracking_error_deg = max(self.result.max_tracking_error_deg, deg)
         return X_WS, X_WT
@@ -119,11 +124,10 @@ class Episode:
             back = X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m])
             return all(robot.reach_error(X)[0] < 0.01 and robot.reach_error(X)[1] < 0.1 for X in (X_WE, back))
 
-        table_z = 0.0 if scene.pedestal is None else -1.0  # on a stand, the table is out of the fingers' way
         chosen = grasping.choose(
             grasps,
             X_WS,
-            table_z,
+            0.0,
             scene.assets.source,
             scene.assets.target,
             scene.assets.keyframe_paths(),

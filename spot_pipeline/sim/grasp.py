@@ -144,22 +144,35 @@ def choose(
     tree = cKDTree(target_points)
     target_floor = float(target.bounds[0, 2])
     reach = np.linalg.norm([HAND_HALF[1], HAND_Z[0]])
+    ranked = []
     for score, g in scored[:limit]:
-        clear = True
-        for X_TS in paths_X_TS:
-            for X in X_TS:
-                X_TE = X @ g.X_SE
-                if transform_points(X_TE, corners)[:, 2].min() < target_floor + config.table_clearance_m:
-                    clear = False
-                    break
-                near = target_points[tree.query_ball_point(X_TE[:3, 3], reach)]
-                if len(near) and _gripper_hits(
-                    transform_points(invert(X_TE), near), g.width / 2, config.clearance_m, open_fingers=False
-                ):
-                    clear = False
-                    break
-            if not clear:
-                break
-        if clear and (feasible is None or feasible(X_WS @ g.X_SE)):
+        clear = _clear_share(g, paths_X_TS, corners, tree, target_points, target_floor, reach, config)
+        ranked.append((clear, score, g))
+        if clear == 1.0 and (feasible is None or feasible(X_WS @ g.X_SE)):
+            return Grasp(g.X_SE, g.width, score)
+    # No grasp clears the target all the way (a plate pushed into a slot): the one that gets furthest.
+    ranked.sort(key=lambda r: (-r[0], -r[1]))
+    for clear, score, g in ranked:
+        if clear > 0.5 and (feasible is None or feasible(X_WS @ g.X_SE)):
             return Grasp(g.X_SE, g.width, score)
     return None
+
+
+def _clear_share(g, paths_X_TS, corners, tree, target_points, target_floor, reach, config) -> float:
+    """Mean over the demos of the share of their keyframes the hand gets through before touching the
+    target (1: clear throughout)."""
+    shares = []
+    for X_TS in paths_X_TS:
+        clear = 0
+        for X in X_TS:
+            X_TE = X @ g.X_SE
+            if transform_points(X_TE, corners)[:, 2].min() < target_floor + config.table_clearance_m:
+                break
+            near = target_points[tree.query_ball_point(X_TE[:3, 3], reach)]
+            if len(near) and _gripper_hits(
+                transform_points(invert(X_TE), near), g.width / 2, config.clearance_m, open_fingers=False
+            ):
+                break
+            clear += 1
+        shares.append(clear / max(len(X_TS), 1))
+    return float(np.mean(shares)) if shares else 1.0

@@ -14,8 +14,10 @@ from spot_pipeline.sim.scene import Scene
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.register import RegisterConfig, register
 from spot_pipeline.tracking.tracker import LOST, ObjectTracker, TrackConfig
+from spot_pipeline.trajectory.canonical import turn_upright
 
 ORACLE, PERCEPTION = "oracle", "perception"
+WORLD_UP_Z = np.array([0.0, 0.0, 1.0])
 MODES = (ORACLE, PERCEPTION)
 
 
@@ -103,7 +105,11 @@ class Perception:
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         """(X_WS, X_WT) as the robot believes them now."""
         if self.config.mode == PERCEPTION:
-            return self.estimates["source"], self.estimates["target"]
+            # A flat target fits its depth upside down as well as upright; gravity says which it is, as in
+            # the canonicalize stage.
+            bounds = self.scene.assets.target.bounds
+            X_WT, _ = turn_upright(self.estimates["target"][None], (bounds[0, 2], bounds[1, 2]), WORLD_UP_Z)
+            return self.estimates["source"], X_WT[0]
         c = self.config
         return (
             _noisy(self.scene.X_WS(), self.rng, c.noise_m, c.noise_deg),

@@ -56,7 +56,6 @@ class Scene:
         rng: np.random.Generator,
         config: SceneConfig | None = None,
         asset_dir: Path | None = None,
-        pedestal_m: float = 0.0,
     ) -> None:
         self.assets, self.config = assets, config or SceneConfig()
         self.client = pb.connect(pb.DIRECT)
@@ -85,13 +84,7 @@ class Scene:
         spin = Rotation.from_rotvec(up_S * rng.uniform(-1, 1) * self.config.source_yaw_rad).as_matrix()
         X_TS[:3, :3] = X_TS[:3, :3] @ spin
         X_WS = X_WT @ X_TS
-        X_WS[2, 3] += pedestal_m - transform_points(X_WS, assets.source.vertices)[:, 2].min() + 0.002
-        self.pedestal = None
-        if pedestal_m > 0:
-            lo, hi = assets.source.bounds
-            radius = 0.3 * float(np.min((hi - lo)[:2]))
-            centre = transform_points(X_WS, assets.source.vertices).mean(axis=0)
-            self.pedestal = self._cylinder(radius, pedestal_m, [centre[0], centre[1], pedestal_m / 2])
+        X_WS[2, 3] += -transform_points(X_WS, assets.source.vertices)[:, 2].min() + 0.002
         with quiet_stdout():
             self.target = add_object(self.client, assets.target, X_WT, asset_dir, dynamic=False)
             self.source = add_object(
@@ -131,24 +124,6 @@ class Scene:
             0,
             pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c),
             pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=c),
-            basePosition=position,
-            physicsClientId=c,
-        )
-        pb.changeDynamics(body, -1, lateralFriction=self.config.table_friction, physicsClientId=c)
-        return body
-
-    def _cylinder(self, radius: float, height: float, position) -> int:
-        c = self.client
-        body = pb.createMultiBody(
-            0,
-            pb.createCollisionShape(pb.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=c),
-            pb.createVisualShape(
-                pb.GEOM_CYLINDER,
-                radius=radius,
-                length=height,
-                rgbaColor=[0.3, 0.3, 0.3, 1],
-                physicsClientId=c,
-            ),
             basePosition=position,
             physicsClientId=c,
         )
