@@ -151,6 +151,9 @@ TINY_TRAIN = (
 )
 
 
+TINY_EVALUATE = "{episodes: 1, modes: [oracle], perturbations: [none], max_steps: 3}"
+
+
 def test_a_train_section_adds_the_train_stage(exported):
     folder, _ = exported
     manifest = folder / "spot.yaml"
@@ -172,6 +175,19 @@ def test_a_train_section_adds_the_train_stage(exported):
         assert policy.meta["dataset_hash"] == report["dataset_hash"]
         future, p_end = policy.predict(np.repeat(np.eye(4)[None], 2, axis=0), "pour-water")
         assert future.shape == (4, 4, 4) and 0.0 <= p_end <= 1.0
+
+        # An evaluate: section adds the closed-loop evaluation of that model, after it.
+        manifest.write_text(original + f"train: {TINY_TRAIN}\nevaluate: {TINY_EVALUATE}\n")
+        outcomes = {o.stage: o for o in runner.run_plan(runner.make_plan(folder, overrides=overrides))}
+        assert outcomes["evaluate"].status == "computed" and outcomes["train"].status == "cached"
+        results = json.loads((folder / "spot-out" / "eval" / "results.json").read_text())
+        cells = {(c["method"], c["mode"]) for c in results["cells"]}
+        assert cells == {("spot", "oracle"), ("replay", "oracle")}
+        assert results["tasks"]["pour-water"]["check"] == "pour"  # told by the demos' tilt
+        for cell in results["cells"]:
+            assert cell["episodes"] == 1 and sum(cell["failures"].values()) == 1 - cell["success"]
+        assert (folder / "spot-out" / "eval" / "success.png").stat().st_size > 0
+        assert len(list((folder / "spot-out" / "eval" / "episodes").rglob("*.rrd"))) == 2
     finally:
         manifest.write_text(original)
 
