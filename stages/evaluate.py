@@ -32,6 +32,7 @@ class Params:
     check: str = ""  # place | pour (default: from the demos' tilt)
     tolerance_m: float = 0.02
     tilt_deg: float = 10.0
+    weld: bool = False  # debugging only: weld the source to the hand instead of holding it by friction
 
 
 def config_of(params: Params):
@@ -51,6 +52,7 @@ def config_of(params: Params):
         camera_hz=params.camera_hz,
         max_steps=params.max_steps,
         record=params.record,
+        weld=params.weld,
         check=CheckConfig(kind=params.check, tolerance_m=params.tolerance_m, tilt_deg=params.tilt_deg),
     )
 

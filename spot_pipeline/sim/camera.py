@@ -42,19 +42,6 @@ def intrinsics(width: int, height: int, fov_y_deg: float) -> np.ndarray:
     return np.array([[f, 0, width / 2 - 0.5], [0, f, height / 2 - 0.5], [0, 0, 1.0]])
 
 
-def look_at(eye: np.ndarray, centre: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """X_WC (OpenCV axes: z forward, y down) of a camera at `eye` looking at `centre`."""
-    z = np.asarray(centre, float) - np.asarray(eye, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    X = np.eye(4)
-    X[:3, :3] = np.stack([x, y, z], axis=1)
-    X[:3, 3] = eye
-    return X
-
-
 class SimCamera:
     """A camera fixed in the world at X_WC."""
 

@@ -9,12 +9,13 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
-from spot_pipeline.geometry import invert, make_pose, rotation_distance
+from spot_pipeline.geometry import invert, make_pose, pose_to_quat, rotation_distance
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.sim import grasp as grasping
 from spot_pipeline.sim.bodies import set_body_pose
 from spot_pipeline.sim.checks import Outcome, TaskCheck
 from spot_pipeline.sim.perception import Perception, PerceptionConfig
+from spot_pipeline.sim.robot import GRASP_LINK
 from spot_pipeline.sim.scene import Scene
 
 POLICY, REPLAY = "policy", "replay"
@@ -41,6 +42,7 @@ class EpisodeConfig:
     pregrasp_m: float = 0.08
     retreat_m: float = 0.1
     settle_s: float = 1.0
+    weld: bool = False  # debugging only: weld the source to the hand instead of holding it by friction
     seed: int = 0
 
 
@@ -86,6 +88,7 @@ class Episode:
         self.on_frame = None  # optional hook (ticks) for recordings
         self.X_ES_grasped: np.ndarray | None = None  # true source-in-hand pose after closing, and at release
         self.X_ES_released: np.ndarray | None = None
+        self.weld: int | None = None
 
     # --- the world advancing ---------------------------------------------------------------------
 
@@ -141,6 +144,21 @@ class Episode:
         robot.grip(True, self.step, scene.dt)
         self.held = True
         self.perception.grasped(True)
+        if self.config.weld:
+            X_ES = invert(robot.X_WE()) @ scene.X_WS()
+            q, t = pose_to_quat(invert(X_ES))
+            self.weld = pb.createConstraint(
+                robot.body,
+                GRASP_LINK,
+                scene.source,
+                -1,
+                pb.JOINT_FIXED,
+                [0, 0, 0],
+                [0, 0, 0],
+                t.tolist(),
+                childFrameOrientation=q.tolist(),
+                physicsClientId=scene.client,
+            )
         self.X_ES_grasped = invert(robot.X_WE()) @ scene.X_WS()
         return chosen
 
@@ -244,6 +262,8 @@ class Episode:
                 result.true_X_TS = result.true_X_TS[:first]
         result.end_fired = done
         self.X_ES_released = invert(scene.robot.X_WE()) @ scene.X_WS()
+        if self.weld is not None:
+            pb.removeConstraint(self.weld, physicsClientId=scene.client)
         scene.robot.grip(False, self.step, scene.dt, seconds=0.4)
         self.held = False
         self.perception.grasped(False)

@@ -50,6 +50,7 @@ class EvaluateConfig:
     camera_hz: float = 15.0
     max_steps: int = 25
     record: bool = True  # a Rerun recording per episode
+    weld: bool = False  # debugging only: the source welded to the hand, not held by friction
     check: CheckConfig = field(default_factory=CheckConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
 
@@ -112,6 +113,7 @@ def run_episode(
                 perception=PerceptionConfig(run.mode, config.noise_m, config.noise_deg, config.camera_hz),
                 perturbation=run.perturbation,
                 max_steps=config.max_steps,
+                weld=config.weld,
                 seed=config.seed * 1000 + index,
             ),
         )

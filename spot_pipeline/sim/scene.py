@@ -9,10 +9,11 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
+from spot_pipeline.camera import look_at
 from spot_pipeline.geometry import invert, make_pose, transform_points
 from spot_pipeline.sim.assets import TaskAssets
 from spot_pipeline.sim.bodies import add_object, body_pose
-from spot_pipeline.sim.camera import CameraConfig, SimCamera, look_at
+from spot_pipeline.sim.camera import CameraConfig, SimCamera
 from spot_pipeline.sim.quiet import quiet_stdout
 from spot_pipeline.sim.robot import MotionLimits, Panda
 
@@ -116,7 +117,9 @@ class Scene:
         azimuth = np.radians(self.config.camera_azimuth_deg)
         view = np.cos(azimuth) * side + np.sin(azimuth) * across
         eye = middle + self.config.camera_distance_m * (view * np.cos(elevation) + [0, 0, np.sin(elevation)])
-        self.camera = SimCamera(self.client, look_at(eye, middle + [0, 0, 0.06]), self.config.camera)
+        self.camera = SimCamera(
+            self.client, look_at(eye, middle + [0, 0, 0.06], np.array([0.0, 0, 1])), self.config.camera
+        )
 
     def _box(self, half, position, rgba) -> int:
         c = self.client
