@@ -3,13 +3,13 @@ Panda placing the mug in PyBullet by replaying a demo and under a trained policy
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 from policy_fixtures import synthetic_demos
+from typer.testing import CliRunner
 
+from spot_pipeline.cli import app
+from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import invert, make_pose, transform_points
 from spot_pipeline.policy.data import Symmetry
 from spot_pipeline.sim import grasp as grasping
@@ -105,10 +105,6 @@ def test_the_policy_places_the_mug_in_closed_loop(mug, mug_grasps, mug_policy):
 
 
 def test_evaluate_names_a_missing_model(tmp_path):
-    done = subprocess.run(
-        [sys.executable, "-m", "spot_pipeline", "evaluate", str(tmp_path / "nothing")],
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 2 and done.stderr.strip().count("\n") == 0
-    assert str(tmp_path / "nothing") in done.stderr
+    done = CliRunner().invoke(app, ["evaluate", str(tmp_path / "nothing")])  # in-process: quick
+    assert isinstance(done.exception, InputError)
+    assert str(tmp_path / "nothing") in str(done.exception) and "no policy checkpoint" in str(done.exception)

@@ -13,6 +13,7 @@ from spot_pipeline.policy.fit import fit
 from spot_pipeline.policy.train import TrainConfig
 from spot_pipeline.sim.evaluate import EvaluateConfig, evaluate, markdown, overall
 from spot_pipeline.sim.plots import plot_results
+from spot_pipeline.synth.tasks import TASKS
 
 WORKDIR = Path("bench-work/evaluate")
 
@@ -25,14 +26,19 @@ def _model(data, tracker: str, out: Path, steps: int) -> Path:
 
 
 def bench_evaluate(
-    workdir: Path = WORKDIR, episodes: int = 10, steps: int = 800, extra_episodes: int = 5, seed: int = 0
+    workdir: Path = WORKDIR,
+    episodes: int = 10,
+    steps: int = 800,
+    extra_episodes: int = 5,
+    seed: int = 0,
+    tasks: tuple[str, ...] = tuple(TASKS),
 ) -> dict:
     """Main table: the policy in oracle and perception mode, `episodes` per task (timed: the speed target).
     Extra cells, `extra_episodes` each: the slip, the point-tracking-trained policy, the replay baseline."""
     workdir = Path(workdir)
     out = {"episodes": episodes, "extra_episodes": extra_episodes, "train_steps": steps, "tasks": {}}
     main_cells, extra_cells, main_s = [], [], 0.0
-    for data in build(workdir / "data"):
+    for data in build(workdir / "data", tasks=tasks):
         rc = _model(data, "render-compare", workdir / "models" / f"{data.task}-rc", steps)
         pt = _model(data, "point-tracking", workdir / "models" / f"{data.task}-pt", steps)
         datasets = [data.datasets["render-compare"]]

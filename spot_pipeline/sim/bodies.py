@@ -15,10 +15,12 @@ from spot_pipeline.geometry import pose_from_quat, pose_to_quat
 DENSITY_KG_M3 = 500.0  # a ceramic mug or a filled kettle, counted over its closed volume
 MASS_RANGE_KG = (0.05, 0.8)  # what a Panda carries comfortably
 VISUAL_FACES = 3000  # PyBullet's CPU renderer costs by the triangle
+COLLISION_FACES = 8000
 
 
 def _mesh_digest(mesh: trimesh.Trimesh) -> str:
-    h = hashlib.sha256(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+    h = hashlib.sha256(f"{COLLISION_FACES}/{VISUAL_FACES}".encode())
+    h.update(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
     h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
     return h.hexdigest()[:16]
 
@@ -49,7 +51,8 @@ def mesh_files(mesh: trimesh.Trimesh, folder: Path, pieces: bool) -> tuple[Path,
     digest = _mesh_digest(mesh)
     obj, visual = folder / f"{digest}.obj", folder / f"{digest}.visual.obj"
     if not obj.is_file():
-        _write_obj(mesh, obj)
+        # Bullet tests a concave mesh triangle by triangle every step: 8000 keep a cavity's shape.
+        _write_obj(_decimated(mesh, COLLISION_FACES), obj)
     if not visual.is_file():
         _write_obj(_decimated(mesh, VISUAL_FACES), visual)
     if not pieces:
