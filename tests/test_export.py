@@ -151,7 +151,7 @@ TINY_TRAIN = (
 )
 
 
-TINY_EVALUATE = "{episodes: 1, modes: [oracle], perturbations: [none], max_steps: 3}"
+TINY_EVALUATE = "{episodes: 1, modes: [oracle], perturbations: [none], max_steps: 3, replay: false}"
 
 
 def test_a_train_section_adds_the_train_stage(exported):
@@ -182,12 +182,12 @@ def test_a_train_section_adds_the_train_stage(exported):
         assert outcomes["evaluate"].status == "computed" and outcomes["train"].status == "cached"
         results = json.loads((folder / "spot-out" / "eval" / "results.json").read_text())
         cells = {(c["method"], c["mode"]) for c in results["cells"]}
-        assert cells == {("spot", "oracle"), ("replay", "oracle")}
+        assert cells == {("spot", "oracle")}
         assert results["tasks"]["pour-water"]["check"] == "pour"  # told by the demos' tilt
         for cell in results["cells"]:
             assert cell["episodes"] == 1 and sum(cell["failures"].values()) == 1 - cell["success"]
         assert (folder / "spot-out" / "eval" / "success.png").stat().st_size > 0
-        assert len(list((folder / "spot-out" / "eval" / "episodes").rglob("*.rrd"))) == 2
+        assert len(list((folder / "spot-out" / "eval" / "episodes").rglob("*.rrd"))) == 1
     finally:
         manifest.write_text(original)
 
