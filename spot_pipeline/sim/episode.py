@@ -162,7 +162,7 @@ class Episode:
         self.X_ES_grasped = invert(robot.X_WE()) @ scene.X_WS()
         return chosen
 
-    def _perturb(self, X_SE: np.ndarray) -> None:
+    def _perturb(self) -> None:
         scene, c = self.scene, self.config
         if c.perturbation == "slip":
             self._slip()
@@ -227,7 +227,7 @@ class Episode:
         for step in range(c.max_steps):
             if step == c.perturb_at_step and c.perturbation != "none":
                 first = len(result.true_X_TS)
-                self._perturb(X_SE)
+                self._perturb()
                 self.X_ES_grasped = invert(scene.robot.X_WE()) @ scene.X_WS()  # a slip is no drop
                 self.X_ES_grasped = invert(scene.robot.X_WE()) @ scene.X_WS()  # the slip is no drop
             X_WS, X_WT = self.observe()
