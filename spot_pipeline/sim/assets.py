@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import trimesh
 from spot_pipeline.dataset.native import FRAMES_FILE, META_FILE
 from spot_pipeline.errors import InputError
 from spot_pipeline.policy.data import Demo, Symmetry, read_dataset, read_symmetries
+from spot_pipeline.sim.grasp import TargetSurface
 from spot_pipeline.tracking.tracks import poses_from_columns
 
 ARKIT_UP = np.array([0.0, 1.0, 0.0])
@@ -41,6 +43,11 @@ class TaskAssets:
     def finals(self) -> np.ndarray:
         """(D, 4, 4) each demo's last source-in-target pose."""
         return np.stack([d.X_TS[-1] for d in self.demos])
+
+    @cached_property
+    def target_surface(self) -> TargetSurface:
+        """The target's sampled surface, for grasp clearance (computed once per task)."""
+        return TargetSurface.of(self.target)
 
     def keyframe_paths(self) -> list[np.ndarray]:
         """Per demo (K, 4, 4) its keyframes."""

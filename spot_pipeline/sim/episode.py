@@ -132,7 +132,7 @@ class Episode:
             X_WS,
             0.0,
             scene.assets.source,
-            scene.assets.target,
+            scene.assets.target_surface,
             scene.assets.keyframe_paths(),
             feasible=reachable,
         )

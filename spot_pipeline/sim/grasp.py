@@ -108,12 +108,27 @@ def candidates(mesh: trimesh.Trimesh, config: GraspConfig | None = None, seed: i
     return out
 
 
+@dataclass
+class TargetSurface:
+    """Points on the target's surface and their search tree, for the hand's clearance along the demos."""
+
+    points: np.ndarray  # (N, 3)
+    tree: cKDTree
+    floor: float  # the target's lowest z (the table, for a target standing upright)
+
+    @classmethod
+    def of(cls, target: trimesh.Trimesh) -> TargetSurface:
+        """Sampled once per target: every episode's grasp choice reads it."""
+        points, _ = trimesh.sample.sample_surface_even(target, 20000, seed=1)
+        return cls(points, cKDTree(points), float(target.bounds[0, 2]))
+
+
 def choose(
     grasps: list[Grasp],
     X_WS: np.ndarray,
     table_z: float,
     source: trimesh.Trimesh,
-    target: trimesh.Trimesh,
+    target: TargetSurface,
     paths_X_TS: list[np.ndarray],
     config: GraspConfig | None = None,
     feasible=None,
@@ -140,13 +155,10 @@ def choose(
         grip = min(g.width, 0.02) / 0.02
         scored.append((2.0 * top_down - lever + 1.5 * grip, g))
     scored.sort(key=lambda s: -s[0])
-    target_points, _ = trimesh.sample.sample_surface_even(target, 20000, seed=1)
-    tree = cKDTree(target_points)
-    target_floor = float(target.bounds[0, 2])
     reach = np.linalg.norm([HAND_HALF[1], HAND_Z[0]])
     ranked = []
     for score, g in scored[:limit]:
-        clear = _clear_share(g, paths_X_TS, corners, tree, target_points, target_floor, reach, config)
+        clear = _clear_share(g, paths_X_TS, corners, target, reach, config)
         ranked.append((clear, score, g))
         if clear == 1.0 and (feasible is None or feasible(X_WS @ g.X_SE)):
             return Grasp(g.X_SE, g.width, score)
@@ -158,7 +170,7 @@ def choose(
     return None
 
 
-def _clear_share(g, paths_X_TS, corners, tree, target_points, target_floor, reach, config) -> float:
+def _clear_share(g, paths_X_TS, corners, target: TargetSurface, reach, config) -> float:
     """Mean over the demos of the share of their keyframes the hand gets through before touching the
     target (1: clear throughout)."""
     shares = []
@@ -166,9 +178,9 @@ def _clear_share(g, paths_X_TS, corners, tree, target_points, target_floor, reac
         clear = 0
         for X in X_TS:
             X_TE = X @ g.X_SE
-            if transform_points(X_TE, corners)[:, 2].min() < target_floor + config.table_clearance_m:
+            if transform_points(X_TE, corners)[:, 2].min() < target.floor + config.table_clearance_m:
                 break
-            near = target_points[tree.query_ball_point(X_TE[:3, 3], reach)]
+            near = target.points[target.tree.query_ball_point(X_TE[:3, 3], reach)]
             if len(near) and _gripper_hits(
                 transform_points(invert(X_TE), near), g.width / 2, config.clearance_m, open_fingers=False
             ):

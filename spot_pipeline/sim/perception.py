@@ -44,8 +44,6 @@ class Perception:
         self.every = max(round(1.0 / (config.camera_hz * scene.dt)), 1)
         self.ticks = 0
         self.frame: Frame | None = None
-        self.lost_frames = 0
-        self.frames = 0
         self.trackers: dict[str, ObjectTracker] = {}
         self.X_ES: np.ndarray | None = None  # the held source in the gripper frame, as last tracked
         if config.mode == PERCEPTION:
@@ -80,11 +78,9 @@ class Perception:
         arm = frame.segmentation == self.scene.robot.body
         occluder = np.where(arm, frame.depth, 0.0).astype(np.float32) if arm.any() else None
         obs = Observation(frame.depth, frame.K, frame.rgb, occluder=occluder)
-        self.frames += 1
         X_WE = self.scene.robot.X_WE()
         for role, tracker in self.trackers.items():
             step = tracker.step(obs, frame.X_WC)
-            self.lost_frames += step.status == LOST
             if role == "source" and self.X_ES is not None:
                 if step.status == LOST:
                     # Held and out of sight: it moves with the hand, so the hand says where to look.
