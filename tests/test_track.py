@@ -16,11 +16,11 @@ from spot_pipeline import runner
 from spot_pipeline.capture import Capture
 from spot_pipeline.geometry import make_pose, pose_from_quat
 from spot_pipeline.metrics import add, add_s, auc, mask_iou
-from spot_pipeline.render import MeshRenderer, crop_intrinsics
+from spot_pipeline.render import MeshRenderer, crop_intrinsics, square_box
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import refine
-from spot_pipeline.tracking.register import register
+from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register
 from spot_pipeline.tracking.score import confidence
 from stages.track import POSE_COLUMNS, load_masks
 
@@ -209,3 +209,39 @@ def test_a_tracked_object_in_front_hides_instead_of_misleading():
         for o in (blind, aware)
     }
     assert error[True] < 0.003 and error[False] > 0.005  # the blind refinement is pulled onto the wall
+
+
+def test_registration_turns_a_box_round_to_the_face_with_the_bar():
+    """A box with a bar on one face fits almost as well half-turned; the flip check finds the face."""
+    box = trimesh.creation.box((0.16, 0.12, 0.10))
+    bar = trimesh.creation.box((0.10, 0.015, 0.015))
+    bar.apply_translation([0.025, -0.0675, 0.0])  # off the face's middle: no exact symmetry is left
+    obj = TrackedObject("box", trimesh.util.concatenate([box, bar]))
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    X_CO = make_pose(cv2.Rodrigues(np.array([1.9, 0.0, 0.0]))[0] @ cv2.Rodrigues(np.array([0, 0, 0.3]))[0])
+    X_CO[:3, 3] = [0.0, 0.0, 0.6]
+    depth = obj.render_in_image(K, X_CO, (160, 120))
+    obs = Observation(depth, K, mask=depth > 0)
+    # The half turn that moves the bar to the back (the others leave the shape as it was).
+    turned = max((X_CO @ f for f in obj.flips_O), key=lambda X: add_s(X[None], X_CO[None], obj.samples_O)[0])
+    assert add_s(turned[None], X_CO[None], obj.samples_O)[0] > 0.003
+    v, u = np.nonzero(obs.mask)
+    box_px = square_box((u.min(), v.min(), u.max(), v.max()), 1.3)
+    found = _best_flip(obs, _masked(obs), obj, turned, box_px, RegisterConfig())
+    assert add(found[None], X_CO[None], obj.samples_O)[0] < 0.005
+
+
+def test_pixels_another_object_explains_are_no_evidence():
+    """A disk posed flat against a tracked wall fits the depth there, but those pixels are the wall's."""
+    plate = TrackedObject("plate", trimesh.creation.cylinder(radius=0.1, height=0.01))
+    wall = TrackedObject("wall", trimesh.creation.box((0.5, 0.5, 0.02)))
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    X_C_wall = make_pose(t=[0.0, 0.0, 0.8])
+    X_C_plate = make_pose(t=[0.0, 0.0, 0.795])  # its front face flush with the wall's (0.79 m)
+    observed = wall.render_in_image(K, X_C_wall, (160, 120))
+    fit_blind, visible_blind, _ = confidence(Observation(observed, K), plate, X_C_plate)
+    aware = Observation(observed, K, occluder=observed)
+    _, visible_tracking, _ = confidence(aware, plate, X_C_plate)
+    _, visible_strict, _ = confidence(aware, plate, X_C_plate, strict=True)
+    assert fit_blind > 0.9 and visible_blind > 0.9 and visible_tracking > 0.9
+    assert visible_strict < 0.05  # taking a lost plate back there needs evidence of its own

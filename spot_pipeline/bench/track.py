@@ -12,6 +12,7 @@ import trimesh
 
 from spot_pipeline import runner
 from spot_pipeline.geometry import rotation_distance
+from spot_pipeline.manifest import load_manifest
 from spot_pipeline.metrics import add, add_s, auc
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.tasks import TASKS
@@ -107,6 +108,7 @@ def _score_capture(
     tracks = read_tracks(entry / "tracks.parquet")
     report = json.loads((entry / "track.json").read_text())
     K = np.array(info["K_depth"])
+    symmetric = {role: spec.symmetry is not None for role, spec in load_manifest(folder).objects.items()}
     rows = []
     for role, name in info["objects"].items():
         obj = TrackedObject(name, trimesh.load(folder / "gt" / "meshes" / f"{name}.ply", force="mesh"))
@@ -129,6 +131,8 @@ def _score_capture(
             "scored_frames": int(scored.sum()),
             "add_auc": auc(e_add[scored]),
             "adds_auc": auc(e_adds[scored]),
+            # YCB-Video's ADD(-S): ADD-S for the objects the manifest declares symmetric, ADD for the rest.
+            "add_or_adds_auc": auc((e_adds if symmetric[role] else e_add)[scored]),
             "rotation_error_deg": float(rot[scored].mean()),
             "translation_error_mm": float(trans[scored].mean() * 1000),
             "lost_rate": float((status == "lost").mean()),
@@ -174,12 +178,14 @@ def _recovery(row: dict, case: str) -> dict:
 def table(result: dict) -> str:
     """The summary as a Markdown table."""
     lines = [
-        "| task | method | object | ADD AUC | ADD-S AUC | rot ° | trans mm | lost | reg ok | reg s | fps |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | method | object | ADD AUC | ADD-S AUC | ADD(-S) AUC | rot ° | trans mm | lost | reg ok "
+        "| reg s | fps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["summary"]:
         lines.append(
             f"| {r['task']} | {r['method']} | {r['object']} | {r['add_auc']:.1f} | {r['adds_auc']:.1f} | "
+            f"{r['add_or_adds_auc']:.1f} | "
             f"{r['rotation_error_deg']:.2f} | {r['translation_error_mm']:.1f} | "
             f"{100 * r['lost_rate']:.1f}% | "
             f"{100 * r['registration_success']:.0f}% | {r['registration_s']:.2f} | {r['tracking_fps']:.0f} |"

@@ -72,6 +72,18 @@ class TrackedObject:
         hull = trimesh.convex.convex_hull(self.samples_O).vertices
         return float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
 
+    @cached_property
+    def flips_O(self) -> np.ndarray:
+        """Half turns (3, 4, 4) about the principal axes through the surface's centroid: a box, a plate
+        or a can turned this way looks almost the same, and a registration may land on the wrong one."""
+        centroid = self.samples_O.mean(axis=0)
+        _, axes = np.linalg.eigh(np.cov((self.samples_O - centroid).T))
+        out = np.tile(np.eye(4), (3, 1, 1))
+        for k, axis in enumerate(axes.T):
+            out[k, :3, :3] = 2 * np.outer(axis, axis) - np.eye(3)  # 180° about `axis`
+            out[k, :3, 3] = centroid - out[k, :3, :3] @ centroid
+        return out
+
     def box(
         self, K: np.ndarray, X_CO: np.ndarray, pad: float = 0.1
     ) -> tuple[float, float, float, float] | None:

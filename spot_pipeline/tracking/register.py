@@ -26,6 +26,7 @@ class RegisterConfig:
     refine_best: int = 6
     distinct_m: float = 0.004  # two hypotheses whose renders differ by less than this are one
     polish_deg: tuple[float, ...] = (12.0, 6.0)  # the best are turned by these about each camera axis
+    flip_margin: float = 0.005  # a half-turned winner must score this much better to replace it
     refine: RefineConfig = field(
         default_factory=lambda: RefineConfig(renders=3, iterations=5, window_px=(6, 4, 3, 2, 2, 1))
     )
@@ -145,6 +146,19 @@ def _masked(obs: Observation) -> Observation:
     return masked
 
 
+def _best_flip(
+    obs: Observation, masked: Observation, obj: TrackedObject, X_CO: np.ndarray, box, config: RegisterConfig
+) -> np.ndarray:
+    """X_CO or one of its half turns about the object's principal axes, refined, whichever explains the
+    view best: a box with a slot on one face fits nearly as well turned round, and only the fine
+    comparison sees the slot."""
+    flipped = [refine(masked, obj, X_CO @ flip, config.final).X_CO for flip in obj.flips_O]
+    candidates = np.stack([X_CO, *flipped])
+    value = score_poses(obs, obj, candidates, box, 64).value
+    best = int(np.argmax(value))
+    return candidates[best] if value[best] > value[0] + config.flip_margin else X_CO
+
+
 def register(
     obs: Observation,
     obj: TrackedObject,
@@ -185,6 +199,7 @@ def register(
     turned, _ = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, symmetry_axis(obj))
     if turned is not None:
         X_final = refine(masked, obj, turned, config.final).X_CO
+    X_final = _best_flip(obs, masked, obj, X_final, box, config)
     final: Comparison = score_poses(obs, obj, X_final[None], box, 64)
     return Registration(
         X_final, float(final.value[0]), float(final.depth_fit[0]), float(final.silhouette[0]), hypotheses

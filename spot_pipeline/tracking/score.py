@@ -45,17 +45,26 @@ def compare(
     inside_o=None,
     inlier_m: float = INLIER_M,
     occlusion_m: float = OCCLUSION_M,
+    strict: bool = False,
 ) -> Comparison:
     """Compare renders (B, H, W) with an observation (H, W) sampled on the same pixels; occluder_o (H, W)
     is the rendered depth of the other tracked objects, whose nearer pixels count as hiding the model;
-    inside_o (H, W) says which pixels lie inside the image."""
+    inside_o (H, W) says which pixels lie inside the image. `strict` (for taking a lost object back)
+    also gives the other objects the pixels where the model would lie on their surface."""
     rendered = depth_r > 0  # (B, H, W)
     valid = depth_o > 0
     diff = depth_o[None] - depth_r
     measured = rendered & valid[None]
     occluded = measured & (diff < -occlusion_m)
     if occluder_o is not None:
+        # Pixels another tracked object is rendered over, and nearer, hide the model.
         occluded |= measured & hidden_by(occluder_o[None], depth_r)
+        if strict:
+            # Where the model would lie on another object's surface and the depth seen is that surface,
+            # the pixel is the other object's, not evidence for a pose flat against it (a lost plate
+            # "found" on the oven's front). Not while tracking: a pot in its vase touches the vase too.
+            on_other = (occluder_o > 0) & (np.abs(depth_o - occluder_o) < inlier_m)
+            occluded |= measured & on_other[None] & (np.abs(depth_r - occluder_o[None]) < inlier_m)
     seen = measured & ~occluded
     n_rendered = rendered.sum(axis=(1, 2))
     n_seen = seen.sum(axis=(1, 2))
@@ -122,10 +131,12 @@ def score_poses(
     )
 
 
-def confidence(obs: Observation, obj: TrackedObject, X_CO: np.ndarray) -> tuple[float, float, np.ndarray]:
+def confidence(
+    obs: Observation, obj: TrackedObject, X_CO: np.ndarray, strict: bool = False
+) -> tuple[float, float, np.ndarray]:
     """(depth fit, visible share, rendered depth (H, W)) of one pose at the image's own resolution."""
     depth_r = obj.render_in_image(obs.K, X_CO, obs.size)
     if not (depth_r > 0).any():
         return 0.0, 0.0, depth_r
-    c = compare(depth_r[None], obs.depth, occluder_o=obs.occluder)
+    c = compare(depth_r[None], obs.depth, occluder_o=obs.occluder, strict=strict)
     return float(c.depth_fit[0]), float(c.visible[0]), depth_r

@@ -108,9 +108,12 @@ class ObjectTracker:
         X[:3, 3] = (last[:3, :3] @ centre + last[:3, 3]) + self.config.velocity * moved - X[:3, :3] @ centre
         return X
 
-    def _judge(self, obs: Observation, X_CO: np.ndarray) -> tuple[float, bool, np.ndarray]:
-        """(confidence, whether enough of the object is in view and unhidden to judge, rendered depth)."""
-        fit, visible, rendered = confidence(obs, self.obj, X_CO)
+    def _judge(
+        self, obs: Observation, X_CO: np.ndarray, strict: bool = False
+    ) -> tuple[float, bool, np.ndarray]:
+        """(confidence, whether enough of the object is in view and unhidden to judge, rendered depth);
+        `strict` when a lost object would be taken back (see `score.compare`)."""
+        fit, visible, rendered = confidence(obs, self.obj, X_CO, strict)
         enough = int((rendered > 0).sum()) >= 20
         self.hidden = enough and visible < self.config.min_visible
         judged = enough and visible >= self.config.min_visible
@@ -155,7 +158,7 @@ class ObjectTracker:
         best, best_fit = None, -1.0
         for offset in self.perturbations:
             candidate = refine(obs, self.obj, X_CO @ offset, cheap).X_CO
-            fit, judged, _ = self._judge(obs, candidate)
+            fit, judged, _ = self._judge(obs, candidate, strict=True)
             if judged and fit > best_fit:
                 best, best_fit = candidate, fit
         if best_fit < self.config.recover:
@@ -173,7 +176,7 @@ class ObjectTracker:
                     and self._reachable(registered.X_CO, X_CW)
                     and self._colours_agree(obs, registered.X_CO)
                 ):
-                    fit, judged, _ = self._judge(obs, registered.X_CO)
+                    fit, judged, _ = self._judge(obs, registered.X_CO, strict=True)
                     if judged and fit > best_fit:
                         best, best_fit = registered.X_CO, fit
                 if best_fit >= self.config.recover:
@@ -196,7 +199,7 @@ class ObjectTracker:
                 self.frames += 1
                 return TrackStep(X_CO_pred, X_WC @ X_CO_pred, 0.0, LOST, rendered)
         X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
-        fit, judged, rendered = self._judge(obs, X_CO)
+        fit, judged, rendered = self._judge(obs, X_CO, strict=self.status == LOST)
         self.frames += 1
         if self.status == TRACKED and judged and fit >= config.lose:
             status = TRACKED
