@@ -49,8 +49,11 @@ class Params:
 
 
 def context(manifest, subject: str) -> dict:
-    """Each role's object name."""
-    return {"objects": {role: o.name for role, o in manifest.objects.items()}}
+    """Each role's object name, and which are declared symmetric about z."""
+    return {
+        "objects": {role: o.name for role, o in manifest.objects.items()},
+        "symmetric_z": {role: o.symmetry == "z" for role, o in manifest.objects.items()},
+    }
 
 
 def run(inputs, params: Params, out_dir: Path, rec) -> None:
@@ -61,7 +64,11 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     segment = inputs["segment"].path
     detections = json.loads((segment / "detections.json").read_text())
     objects = {
-        role: TrackedObject(name, trimesh.load(inputs["reconstruct"][name].path / "mesh.ply", force="mesh"))
+        role: TrackedObject(
+            name,
+            trimesh.load(inputs["reconstruct"][name].path / "mesh.ply", force="mesh"),
+            symmetric_z=inputs.context.get("symmetric_z", {}).get(role, False),
+        )
         for role, name in inputs.context["objects"].items()
     }
     first = capture.frame(0)

@@ -60,7 +60,8 @@ class Perception:
         }
         config = RegisterConfig(subdivisions=1, in_plane=12, cells=32, refine_best=8)
         for role, (body, mesh) in bodies.items():
-            obj = TrackedObject(role, mesh)
+            symmetric = scene.assets.symmetry.source_z if role == "source" else scene.assets.symmetry.target_z
+            obj = TrackedObject(role, mesh, symmetric_z=symmetric)
             mask = frame.segmentation == body
             found = register(Observation(frame.depth, frame.K, frame.rgb, mask), obj, config)
             X_WO = frame.X_WC @ found.X_CO if found is not None else getattr(scene, f"X_W{role[0].upper()}")()

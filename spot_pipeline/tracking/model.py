@@ -52,9 +52,14 @@ def hidden_by(occluder_depth: np.ndarray, model_depth: np.ndarray) -> np.ndarray
 class TrackedObject:
     """A mesh ready for render-and-compare: its renderer, centre, radius and surface samples."""
 
-    def __init__(self, name: str, mesh: trimesh.Trimesh, samples: int = 2000) -> None:
+    def __init__(
+        self, name: str, mesh: trimesh.Trimesh, samples: int = 2000, symmetric_z: bool = False
+    ) -> None:
         self.name = name
         self.mesh = mesh
+        # Declared a solid of revolution about its z axis (manifest `symmetry: z`): a turn about that
+        # axis changes nothing, so none is ever tried.
+        self.symmetric_z = symmetric_z
         self.renderer = MeshRenderer(mesh)
         lo, hi = mesh.bounds
         self.centre_O = (lo + hi) / 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -46,6 +47,7 @@ class Registration:
     hypotheses: int
 
 
+@functools.cache
 def viewpoint_rotations(subdivisions: int, in_plane: int) -> np.ndarray:
     """Rotations R_CO (N, 3, 3) looking at the object from every icosphere vertex, each at in-plane turns."""
     views = trimesh.creation.icosphere(subdivisions).vertices  # directions object → camera
@@ -59,7 +61,9 @@ def viewpoint_rotations(subdivisions: int, in_plane: int) -> np.ndarray:
         for angle in np.arange(in_plane) * 2 * np.pi / in_plane:
             spin = Rotation.from_rotvec([0, 0, angle]).as_matrix()
             out.append((R_OC @ spin).T)
-    return np.array(out)
+    out = np.array(out)
+    out.setflags(write=False)  # cached and shared
+    return out
 
 
 def _place(obj: TrackedObject, R_CO: np.ndarray, centre_C: np.ndarray) -> np.ndarray:
@@ -196,7 +200,9 @@ def register(
     X_final = refine(masked, obj, refined[winner], config.final).X_CO
     # The mask may come from a detector that guessed the turn of a near-symmetric object; the depth
     # and colours around it have the last word.
-    turned, _ = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, symmetry_axis(obj))
+    turned = None
+    if not obj.symmetric_z:
+        turned, _ = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, symmetry_axis(obj))
     if turned is not None:
         X_final = refine(masked, obj, turned, config.final).X_CO
     X_final = _best_flip(obs, masked, obj, X_final, box, config)

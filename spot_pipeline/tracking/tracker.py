@@ -42,7 +42,11 @@ class TrackConfig:
     min_colour: float = 0.5  # colour agreement a re-detection needs
     spin_every: int = 10  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
     register: RegisterConfig = field(default_factory=RegisterConfig)
-    redetect: RegisterConfig = field(default_factory=lambda: RegisterConfig(subdivisions=1, refine_best=4))
+    # Re-detections are registered on a coarser grid: the tracker refines what they find, and a lost
+    # object may be searched for often.
+    redetect: RegisterConfig = field(
+        default_factory=lambda: RegisterConfig(subdivisions=1, in_plane=8, cells=32, refine_best=3)
+    )
 
 
 @dataclass
@@ -203,7 +207,8 @@ class ObjectTracker:
         self.frames += 1
         if self.status == TRACKED and judged and fit >= config.lose:
             status = TRACKED
-            if config.spin_every and self.frames % config.spin_every == 0 and fit >= config.recover:
+            spin_due = config.spin_every and self.frames % config.spin_every == 0 and not self.obj.symmetric_z
+            if spin_due and fit >= config.recover:
                 turned, turn = best_spin(obs, self.obj, X_CO, self.axis)
                 # A turn is taken only when two checks in a row agree on it (a passing hand can fool one).
                 steps = 24
