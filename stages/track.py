@@ -105,10 +105,14 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     statuses = {role: None for role in objects}
     templates: dict[str, ObjectTemplate] = {}
     previous: dict = {}
+    # The target first: it is usually the larger and the stiller, and its fresh render then serves as the
+    # source's occluder, where the other order renders it again at its last pose.
+    order = sorted(trackers, key=lambda role: role != "target")
     for frame in progress.track(capture.frames(), total=len(capture), unit="frames"):
         obs = Observation(frame.depth, frame.K, frame.rgb)
         steps = {}
-        for role, tracker in trackers.items():
+        for role in order:
+            tracker = trackers[role]
             started = time.perf_counter()  # what each object's tracking costs, its occluders included
             if params.method == "render-compare":
                 obs.occluder = _occluder(objects, role, steps, previous, frame)

@@ -28,11 +28,11 @@ from spot_pipeline.trajectory.canonical import average_pose, tilt
 POUR_ZONE = ("tilt", "pour", "untilt")  # pour-water segments where the kettle may lean
 
 
-def bench_export(demos_per_task: int = 3, seed: int = 0, timed_demos: int = 8) -> dict:
+def bench_export(demos_per_task: int = 3, seed: int = 0, timed_demos: int = 8, tasks=tuple(TASKS)) -> dict:
     """Accuracy of the exported trajectories per task, and the wall time of a cold `run`."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for task in TASKS:
+        for task in tasks:
             folder = Path(tmp) / task
             generate(synth_config(task, demos_per_task, seed), folder)
             plan = runner.make_plan(folder, overrides={"export": {"format": "lerobot"}})
