@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ DENSITY_KG_M3 = 500.0  # a ceramic mug or a filled kettle, counted over its clos
 MASS_RANGE_KG = (0.05, 0.8)  # what a Panda carries comfortably
 VISUAL_FACES = 3000  # PyBullet's CPU renderer costs by the triangle
 COLLISION_FACES = 8000
+ROBOT_VISUAL_FACES = 1500  # per link
 
 
 def _mesh_digest(mesh: trimesh.Trimesh) -> str:
@@ -64,6 +66,41 @@ def mesh_files(mesh: trimesh.Trimesh, folder: Path, pieces: bool) -> tuple[Path,
         pb.vhacd(str(obj), str(tmp), str(folder / f"{digest}.vhacd.log"), resolution=200000, depth=12)
         tmp.replace(hulls)
     return obj, visual, hulls
+
+
+def light_urdf(urdf: Path, folder: Path, visual_faces: int = ROBOT_VISUAL_FACES) -> Path:
+    """A copy of a URDF (written once into `folder`) whose visual meshes are decimated to at most
+    `visual_faces` triangles each, its collision meshes unchanged: the Panda's visual meshes have
+    100k triangles, which PyBullet's CPU renderer draws one by one in every camera frame."""
+    text = urdf.read_text()
+    key = hashlib.sha256(f"{visual_faces}".encode() + text.encode()).hexdigest()[:12]
+    out = folder / f"{urdf.stem}-{key}" / urdf.name
+    if out.is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def resolve(name: str) -> Path:
+        return urdf.parent / name.removeprefix("package://")
+
+    def replace(match: re.Match) -> str:
+        block = match.group(0)
+        name = re.search(r'filename="([^"]+)"', block).group(1)
+        light = out.parent / f"{Path(name).stem}.obj"
+        if not light.is_file():
+            _write_obj(_decimated(trimesh.load(resolve(name), force="mesh"), visual_faces), light)
+        return block.replace(name, str(light))
+
+    text = re.sub(r"<visual>.*?</visual>", replace, text, flags=re.S)
+    text = re.sub(
+        r'(<collision>.*?filename=")([^"]+)(")',
+        lambda m: m.group(1) + str(resolve(m.group(2))) + m.group(3),
+        text,
+        flags=re.S,
+    )
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(text)
+    tmp.replace(out)
+    return out
 
 
 def mean_colour(mesh: trimesh.Trimesh) -> list[float]:

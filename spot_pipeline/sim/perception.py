@@ -81,8 +81,13 @@ class Perception:
         obs = Observation(frame.depth, frame.K, frame.rgb, occluder=occluder)
         X_WE = self.scene.robot.X_WE()
         for role, tracker in self.trackers.items():
+            held = role == "source" and self.X_ES is not None
+            if held:
+                # Held, it moves with the hand: the arm's own kinematics predict it better than its
+                # past velocity (refinement from there still sees a slip in the fingers).
+                tracker.history = [X_WE @ self.X_ES]
             step = tracker.step(obs, frame.X_WC)
-            if role == "source" and self.X_ES is not None:
+            if held:
                 if step.status == LOST:
                     # Held and out of sight: it moves with the hand, so the hand says where to look.
                     tracker.history = [X_WE @ self.X_ES]

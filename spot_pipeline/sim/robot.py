@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
@@ -16,6 +17,7 @@ FINGERS = (9, 10)
 GRASP_LINK = 11  # panda_grasptarget: z out of the fingers, the fingers closing along y
 REST = np.array([0.0, -0.5, 0.0, -2.2, 0.0, 1.7, 0.785])
 FINGER_MAX_M = 0.04  # each finger: the gripper opens to 8 cm
+URDF = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
 
 
 @dataclass
@@ -32,11 +34,13 @@ class MotionLimits:
 class Panda:
     """A fixed-base Panda at X_WB; `step` advances the world (the caller's, so cameras can watch)."""
 
-    def __init__(self, client: int, X_WB: np.ndarray, limits: MotionLimits | None = None) -> None:
+    def __init__(
+        self, client: int, X_WB: np.ndarray, limits: MotionLimits | None = None, urdf: Path = URDF
+    ) -> None:
         self.client, self.limits = client, limits or MotionLimits()
         q, t = pose_to_quat(X_WB)
         self.body = pb.loadURDF(
-            str(pybullet_data.getDataPath() + "/franka_panda/panda.urdf"),
+            str(urdf),
             t.tolist(),
             q.tolist(),
             useFixedBase=True,

@@ -12,10 +12,10 @@ from scipy.spatial.transform import Rotation
 from spot_pipeline.camera import look_at
 from spot_pipeline.geometry import invert, make_pose, transform_points
 from spot_pipeline.sim.assets import TaskAssets
-from spot_pipeline.sim.bodies import add_object, body_pose
+from spot_pipeline.sim.bodies import add_object, body_pose, light_urdf
 from spot_pipeline.sim.camera import CameraConfig, SimCamera
 from spot_pipeline.sim.quiet import quiet_stdout
-from spot_pipeline.sim.robot import MotionLimits, Panda
+from spot_pipeline.sim.robot import URDF, MotionLimits, Panda
 
 TABLE_HALF = (0.8, 0.8, 0.02)
 
@@ -111,7 +111,7 @@ class Scene:
             side = -side
         base = middle - side * self.config.robot_distance_m
         X_WB = make_pose(_yaw(np.arctan2(side[1], side[0])), base)
-        self.robot = Panda(self.client, X_WB, self.config.limits)
+        self.robot = Panda(self.client, X_WB, self.config.limits, light_urdf(URDF, asset_dir))
 
         elevation = np.radians(self.config.camera_elevation_deg)
         azimuth = np.radians(self.config.camera_azimuth_deg)
