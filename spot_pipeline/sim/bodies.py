@@ -73,7 +73,7 @@ def light_urdf(urdf: Path, folder: Path, visual_faces: int = ROBOT_VISUAL_FACES)
     `visual_faces` triangles each, its collision meshes unchanged: the Panda's visual meshes have
     100k triangles, which PyBullet's CPU renderer draws one by one in every camera frame."""
     text = urdf.read_text()
-    key = hashlib.sha256(f"{visual_faces}".encode() + text.encode()).hexdigest()[:12]
+    key = hashlib.sha256(f"v2/{visual_faces}".encode() + text.encode()).hexdigest()[:12]
     out = folder / f"{urdf.stem}-{key}" / urdf.name
     if out.is_file():
         return out
@@ -85,7 +85,7 @@ def light_urdf(urdf: Path, folder: Path, visual_faces: int = ROBOT_VISUAL_FACES)
     def replace(match: re.Match) -> str:
         block = match.group(0)
         name = re.search(r'filename="([^"]+)"', block).group(1)
-        light = out.parent / f"{Path(name).stem}.obj"
+        light = out.parent / f"{Path(name).parent.name}-{Path(name).stem}.obj"
         if not light.is_file():
             _write_obj(_decimated(trimesh.load(resolve(name), force="mesh"), visual_faces), light)
         return block.replace(name, str(light))
