@@ -67,7 +67,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         role: TrackedObject(
             name,
             trimesh.load(inputs["reconstruct"][name].path / "mesh.ply", force="mesh"),
-            symmetric_z=inputs.context.get("symmetric_z", {}).get(role, False),
+            symmetric_z=inputs.context["symmetric_z"][role],
         )
         for role, name in inputs.context["objects"].items()
     }

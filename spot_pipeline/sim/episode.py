@@ -229,7 +229,6 @@ class Episode:
                 first = len(result.true_X_TS)
                 self._perturb()
                 self.X_ES_grasped = invert(scene.robot.X_WE()) @ scene.X_WS()  # a slip is no drop
-                self.X_ES_grasped = invert(scene.robot.X_WE()) @ scene.X_WS()  # the slip is no drop
             X_WS, X_WT = self.observe()
             if plan is None:
                 X_TS = invert(X_WT) @ X_WS

@@ -13,7 +13,7 @@ from spot_pipeline.sim.camera import Frame
 from spot_pipeline.sim.scene import Scene
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.register import RegisterConfig, register
-from spot_pipeline.tracking.tracker import LOST, ObjectTracker, TrackConfig
+from spot_pipeline.tracking.tracker import ObjectTracker, TrackConfig
 from spot_pipeline.trajectory.canonical import turn_upright
 
 ORACLE, PERCEPTION = "oracle", "perception"
@@ -84,17 +84,12 @@ class Perception:
             held = role == "source" and self.X_ES is not None
             if held:
                 # Held, it moves with the hand: the arm's own kinematics predict it better than its
-                # past velocity (refinement from there still sees a slip in the fingers).
+                # past velocity (refinement from there still sees a slip in the fingers), and a lost
+                # tracker holds that prediction, so out of sight the hand says where it is.
                 tracker.history = [X_WE @ self.X_ES]
             step = tracker.step(obs, frame.X_WC)
-            if held:
-                if step.status == LOST:
-                    # Held and out of sight: it moves with the hand, so the hand says where to look.
-                    tracker.history = [X_WE @ self.X_ES]
-                    self.estimates[role] = tracker.history[-1]
-                    continue
-                if step.confidence >= tracker.config.recover:
-                    self.X_ES = invert(X_WE) @ step.X_WO
+            if held and step.confidence >= tracker.config.recover:
+                self.X_ES = invert(X_WE) @ step.X_WO
             self.estimates[role] = step.X_WO
 
     def grasped(self, held: bool) -> None:

@@ -200,11 +200,10 @@ def register(
     X_final = refine(masked, obj, refined[winner], config.final).X_CO
     # The mask may come from a detector that guessed the turn of a near-symmetric object; the depth
     # and colours around it have the last word.
-    turned = None
     if not obj.symmetric_z:
         turned, _ = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, symmetry_axis(obj))
-    if turned is not None:
-        X_final = refine(masked, obj, turned, config.final).X_CO
+        if turned is not None:
+            X_final = refine(masked, obj, turned, config.final).X_CO
     X_final = _best_flip(obs, masked, obj, X_final, box, config)
     final: Comparison = score_poses(obs, obj, X_final[None], box, 64)
     return Registration(
