@@ -18,11 +18,11 @@ from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import pose_to_quat
 from spot_pipeline.tracking.tracks import POSE_COLUMNS, Track, read_tracks
 from spot_pipeline.trajectory.canonical import robust_target, source_in_target, tilt, turn_upright
-from spot_pipeline.trajectory.filters import bridge, reject_outliers, savgol_se3
+from spot_pipeline.trajectory.filters import bridge, reject_outliers, savgol_se3, settle_carried
 from spot_pipeline.trajectory.segments import SegmentConfig, find_segments
 
 NAME = "canonicalize"
-VERSION = "2"
+VERSION = "3"
 SCOPE = "capture"
 KINDS = ("demo",)
 UPSTREAM = ("ingest", "reconstruct", "track")
@@ -72,7 +72,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     if params.upright_target:
         bounds = trimesh.load(inputs["reconstruct"][target.object].path / "mesh.ply", force="mesh").bounds
         X_WT, flipped = turn_upright(X_WT, (float(bounds[0, 2]), float(bounds[1, 2])))
-    X_WS = bridge(source.X_WO, good_s)
+    X_WS = bridge(settle_carried(source.X_WO, source.carried), good_s)
     X_TS_raw = source_in_target(X_WT, source.X_WO)
     X_TS = savgol_se3(source_in_target(X_WT, X_WS), params.smooth_window, params.smooth_order)
     X_WS_smooth = savgol_se3(X_WS, params.smooth_window, params.smooth_order)
@@ -113,10 +113,11 @@ def _fps(timestamps: np.ndarray) -> float:
 
 
 def _good(track: Track, params: Params) -> np.ndarray:
+    # A carried frame is unseen, but its pose is the hand's that holds the object: trusted.
     return reject_outliers(
         track.X_WO,
-        track.confidence,
-        track.status != "lost",
+        np.where(track.carried, 1.0, track.confidence),
+        (track.status != "lost") | track.carried,
         params.min_confidence,
         params.jump_m,
         np.radians(params.jump_deg),

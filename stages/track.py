@@ -197,7 +197,7 @@ def _row(frame, role: str, name: str, step) -> dict:
     row = {"frame_index": frame.index, "timestamp": frame.timestamp, "role": role, "object": name}
     row.update(zip(POSE_COLUMNS, [*t, *q], strict=True))
     row.update(zip(("w" + c for c in POSE_COLUMNS), [*wt, *wq], strict=True))
-    row.update(confidence=float(step.confidence), status=step.status)
+    row.update(confidence=float(step.confidence), status=step.status, carried=bool(step.carried))
     return row
 
 
@@ -212,7 +212,7 @@ def _write(out_dir: Path, rows: list[dict], masks: dict, objects: dict, capture:
         ]
         + [(c, pa.float64()) for c in POSE_COLUMNS]
         + [("w" + c, pa.float64()) for c in POSE_COLUMNS]
-        + [("confidence", pa.float32()), ("status", pa.string())]
+        + [("confidence", pa.float32()), ("status", pa.string()), ("carried", pa.bool_())]
     )
     table = pa.Table.from_pylist(rows, schema=schema)
     pq.write_table(table, out_dir / "tracks.parquet")

@@ -22,6 +22,7 @@ from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register
 from spot_pipeline.tracking.score import confidence
+from spot_pipeline.tracking.tracker import ObjectTracker
 from stages.track import POSE_COLUMNS, load_masks
 
 INSTANCE = {"source": 2, "target": 3}
@@ -74,16 +75,13 @@ def _objects(folder: Path) -> dict[str, TrackedObject]:
 def test_tracks_match_ground_truth(mug_demo, tracked):
     table = pq.read_table(tracked / "tracks.parquet")
     expected = ["frame_index", "timestamp", "role", "object", *POSE_COLUMNS, *("w" + c for c in POSE_COLUMNS)]
-    assert table.column_names == [*expected, "confidence", "status"]
+    assert table.column_names == [*expected, "confidence", "status", "carried"]
     assert str(table.schema.field("frame_index").type) == "int32"
+    assert str(table.schema.field("carried").type) == "bool"
     data = table.to_pydict()
     assert set(data["status"]) <= {"tracked", "lost", "reinit"}
     truth = np.load(mug_demo / "gt" / "demo_000" / "poses.npz")
-    cameras = (
-        Capture(runner.make_plan(mug_demo, until="ingest").cache.root).X_WC
-        if False
-        else truth["X_WC_reported"]
-    )
+    cameras = truth["X_WC_reported"]
     for role, obj in _objects(mug_demo).items():
         X_CO, X_WO = _poses(data, role), _poses(data, role, "w")
         np.testing.assert_allclose(X_WO, cameras @ X_CO, atol=1e-6)  # world = the capture's camera · camera
@@ -245,3 +243,38 @@ def test_pixels_another_object_explains_are_no_evidence():
     _, visible_strict, _ = confidence(aware, plate, X_C_plate, strict=True)
     assert fit_blind > 0.9 and visible_blind > 0.9 and visible_tracking > 0.9
     assert visible_strict < 0.05  # taking a lost plate back there needs evidence of its own
+
+
+def test_a_hidden_object_follows_the_hand_that_holds_it():
+    """A box pushed behind a wall by a hand that stays in view follows the hand while hidden, and stays
+    where the hand lets go of it when the hand leaves."""
+    obj = TrackedObject("box", trimesh.creation.box((0.08, 0.08, 0.08)))
+    wall = TrackedObject("wall", trimesh.creation.box((0.4, 0.4, 0.01)))
+    hand = TrackedObject("hand", trimesh.creation.box((0.03, 0.05, 0.03)))
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    size = (160, 120)
+    X_C_wall = make_pose(t=[0.22, 0.0, 0.62])  # hides x > 0.02 at depth 0.62 and beyond
+    wall_depth = wall.render_in_image(K, X_C_wall, size)
+    backdrop = np.full(size[::-1], 0.9, np.float32)
+    # The box slides right (+x) behind the wall, rests, and the hand alone goes back left.
+    push = np.r_[np.linspace(-0.12, 0.08, 25), np.full(4, 0.08)]
+    box_x = np.r_[push, np.full(8, 0.08)]
+    hand_x = np.r_[push, 0.08 - 0.012 * np.arange(1, 9)] - 0.05  # on the box's left face
+    tracker = ObjectTracker(obj, make_pose(t=[box_x[0], 0.0, 0.7]))
+    steps = []
+    for bx, hx in zip(box_x, hand_x, strict=True):
+        layers = [
+            obj.render_in_image(K, make_pose(t=[bx, 0.0, 0.7]), size),
+            hand.render_in_image(K, make_pose(t=[hx, 0.0, 0.58]), size),
+            wall_depth,
+            backdrop,
+        ]
+        stack = np.where(np.stack(layers) > 0, np.stack(layers), np.inf).min(axis=0)
+        depth = np.where(np.isfinite(stack), stack, 0.0).astype(np.float32)
+        steps.append(tracker.step(Observation(depth, K, occluder=wall_depth), np.eye(4)))
+    error = np.array([abs(s.X_WO[0, 3] - bx) for s, bx in zip(steps, box_x, strict=True)])
+    carried = np.array([s.carried for s in steps])
+    hidden = box_x >= 0.07  # wholly behind the wall
+    assert carried[hidden[: len(push)].nonzero()[0]].all()
+    assert error[: len(push)].max() < 0.015  # followed while pushed in
+    assert error[len(push) :].max() < 0.015  # and left where it was let go

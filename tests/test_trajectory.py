@@ -71,6 +71,15 @@ def test_a_still_target_is_averaged_and_a_moved_one_followed():
     assert moving[62:78].all() and not moving[:55].any() and not moving[85:].any()
 
 
+def test_a_still_target_whose_estimate_wavers_at_the_end_keeps_its_pose():
+    """The last frames' estimate drifting 3 cm (the target leaving the view) is no move of the target."""
+    rng = np.random.default_rng(3)
+    positions = np.zeros((150, 3))
+    positions[142:, 0] = np.linspace(0.005, 0.03, 8)
+    used, moving = robust_target(_noisy(_path(positions), rng), np.ones(150, bool), 0.015, np.radians(5), 15)
+    assert not moving.any() and np.linalg.norm(used[:, :3, 3], axis=1).max() < 0.002
+
+
 def test_keyframes_follow_the_distance_and_stop_rules():
     # +x at 10 cm/s for 1 s, still for 1 s, back at 10 cm/s for 0.7 s, still; then a turn of 70° at 35°/s.
     velocity = np.r_[

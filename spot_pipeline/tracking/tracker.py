@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import interpolate, invert
 from spot_pipeline.render import square_box
+from spot_pipeline.tracking.carry import CarryConfig, HandCarry, grip_points
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.redetect import colour_candidates, colour_histogram
 from spot_pipeline.tracking.refine import RefineConfig, refine
@@ -41,6 +42,7 @@ class TrackConfig:
     max_reach_m: float = 0.4  # and never farther than this
     min_colour: float = 0.5  # colour agreement a re-detection needs
     spin_every: int = 10  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
+    carry: CarryConfig | None = field(default_factory=CarryConfig)  # None: a hidden object is just held
     register: RegisterConfig = field(default_factory=RegisterConfig)
     # Re-detections are registered on a coarser grid: the tracker refines what they find, and a lost
     # object may be searched for often.
@@ -58,6 +60,7 @@ class TrackStep:
     confidence: float
     status: str
     rendered: np.ndarray  # (H, W) rendered z-depth at the reported pose (0 off the object)
+    carried: bool = False  # lost from view, the pose follows the hand that holds it
 
 
 def _perturbations(seed: int = 0) -> list[np.ndarray]:
@@ -99,6 +102,13 @@ class ObjectTracker:
         self.frames = 0
         self.perturbations = _perturbations()
         self.hidden = False  # whether the last pose judged lay mostly behind something nearer
+        self.visible = 1.0  # the unhidden share of the object at the last pose judged
+        self.grip_S: np.ndarray | None = None  # (3,) where a hand last covered the object, object frame
+        self.grip_frame = -1
+        self.moving_frame = -1  # the last frame the tracked object was seen moving
+        self.carry: HandCarry | None = None
+        self.last_frame: tuple[Observation, np.ndarray] | None = None  # (observation, X_WC)
+        self.reported_visible = 1.0  # the unhidden share at the last reported pose
 
     def _predict(self) -> np.ndarray:
         if len(self.history) < 2 or self.status == LOST:
@@ -118,6 +128,7 @@ class ObjectTracker:
         """(confidence, whether enough of the object is in view and unhidden to judge, rendered depth);
         `strict` when a lost object would be taken back (see `score.compare`)."""
         fit, visible, rendered = confidence(obs, self.obj, X_CO, strict)
+        self.visible = visible
         enough = int((rendered > 0).sum()) >= 20
         self.hidden = enough and visible < self.config.min_visible
         judged = enough and visible >= self.config.min_visible
@@ -193,6 +204,11 @@ class ObjectTracker:
         """Track into the next frame; `redetect()` may return the object's mask when it is lost."""
         config = self.config
         X_CW = invert(X_WC)
+        carried, X_CO_hand = False, None
+        if config.carry is not None and self.status == TRACKED:
+            X_CO_hand = self._hand_prediction(obs, X_WC)
+        elif self.carry is not None:
+            carried = self._carry_on(obs, X_WC)
         X_CO_pred = X_CW @ self._predict()
         if self.status == LOST and self.hidden and (self.lost_frames + 1) % config.search_every_max:
             # Lost behind something nearer: only a look at the held pose until it may be seen again
@@ -201,10 +217,21 @@ class ObjectTracker:
             if self.hidden:
                 self.lost_frames += 1
                 self.frames += 1
-                return TrackStep(X_CO_pred, X_WC @ X_CO_pred, 0.0, LOST, rendered)
+                return TrackStep(X_CO_pred, X_WC @ X_CO_pred, 0.0, LOST, rendered, carried)
         X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
         fit, judged, rendered = self._judge(obs, X_CO, strict=self.status == LOST)
+        if X_CO_hand is not None:
+            # Sliding into hiding, what is left in view may not say how far the object went (a plate's
+            # face as it enters the oven): where the evidence cannot tell, the hand that holds it does.
+            X_CO_h = refine(obs, self.obj, X_CO_hand, config.refine).X_CO
+            visible = self.visible
+            fit_h, judged_h, rendered_h = self._judge(obs, X_CO_h)
+            if judged_h and fit_h >= fit - config.carry.prefer_hand:
+                X_CO, fit, judged, rendered = X_CO_h, fit_h, judged_h, rendered_h
+            else:
+                self.visible = visible
         self.frames += 1
+        reported_visible = self.visible
         if self.status == TRACKED and judged and fit >= config.lose:
             status = TRACKED
             spin_due = config.spin_every and self.frames % config.spin_every == 0 and not self.obj.symmetric_z
@@ -220,12 +247,15 @@ class ObjectTracker:
                     fit_turned, judged_turned, rendered_turned = self._judge(obs, X_turned)
                     if judged_turned and fit_turned >= fit - 0.02:  # the turn must not fit the depth worse
                         X_CO, fit, judged, rendered = X_turned, fit_turned, judged_turned, rendered_turned
+                        reported_visible = self.visible
         elif self.status == LOST and judged and fit >= config.recover:
             status = REINIT
         else:
             if self.status == TRACKED:
                 self.lost_frames, self.next_search, self.wait = 0, 0, config.search_every
                 self.last_seen = self.history[-1]
+                if self.carry is None:
+                    self._start_carry(obs, X_WC, X_CO_pred)
             else:
                 self.lost_frames += 1
             found = None
@@ -246,8 +276,84 @@ class ObjectTracker:
             else:
                 X_CO, status = X_CO_pred, LOST  # hold the prediction: nothing trustworthy was seen
             fit, judged, rendered = self._judge(obs, X_CO)
+            reported_visible = self.visible
         self.status = LOST if status == LOST else TRACKED
         X_WO = X_WC @ X_CO
+        self.reported_visible, self.last_frame = reported_visible, (obs, X_WC)
+        if self.status == TRACKED:
+            if reported_visible >= config.carry.partly_hidden if config.carry else True:
+                self.carry = None  # in plain view: the object's own evidence leads
+            if config.carry is not None and judged:
+                self._note_grip(obs, X_WC, X_CO, rendered)
+                centre = self.obj.centre_O
+                moved = (
+                    (X_WO[:3, :3] - self.history[-1][:3, :3]) @ centre + X_WO[:3, 3] - self.history[-1][:3, 3]
+                )
+                if status == TRACKED and np.linalg.norm(moved) >= config.carry.min_speed_m:
+                    self.moving_frame = self.frames
         # After a re-initialisation the jump from the held pose is no motion to carry forward.
         self.history = [X_WO] if status == REINIT else [*self.history[-1:], X_WO]
-        return TrackStep(X_CO, X_WO, float(fit if judged else 0.0), status, rendered)
+        return TrackStep(X_CO, X_WO, float(fit if judged else 0.0), status, rendered, carried)
+
+    def _note_grip(self, obs: Observation, X_WC: np.ndarray, X_CO: np.ndarray, rendered: np.ndarray) -> None:
+        """Remember where a hand covers the tracked object (its median point, in the object frame)."""
+        points_W = grip_points(obs, rendered, X_WC, self.config.carry)
+        if len(points_W) >= self.config.carry.min_points:
+            X_OW = invert(X_WC @ X_CO)
+            self.grip_S = X_OW[:3, :3] @ np.median(points_W, axis=0) + X_OW[:3, 3]
+            self.grip_frame = self.frames
+
+    def _hand_prediction(self, obs: Observation, X_WC: np.ndarray) -> np.ndarray | None:
+        """X_CO moved on by the hand's last step when the object, moving with a hand on it, is partly
+        hidden; None otherwise (or when the hand is not found)."""
+        if self.carry is None:
+            if self.last_frame is None or self.reported_visible >= self.config.carry.partly_hidden:
+                return None
+            last_obs, last_X_WC = self.last_frame
+            self._start_carry(last_obs, last_X_WC, invert(last_X_WC) @ self.history[-1])
+            if self.carry is None:
+                return None
+        shift = self.carry.follow(obs, X_WC)
+        if shift is None:
+            self.carry = None
+            return None
+        X_WO = self.history[-1].copy()
+        X_WO[:3, 3] += shift
+        return invert(X_WC) @ X_WO
+
+    def _start_carry(self, obs: Observation, X_WC: np.ndarray, X_CO: np.ndarray) -> None:
+        """Start following the hand on an object that is moving with a hand on it."""
+        config = self.config.carry
+        if config is None or self.grip_S is None:
+            return
+        if max(self.frames - self.grip_frame, self.frames - self.moving_frame) > config.fresh_frames:
+            return
+        X_WO = X_WC @ X_CO
+        self.carry = HandCarry(X_WO[:3, :3] @ self.grip_S + X_WO[:3, 3], obs, X_WC, config)
+
+    def _carry_on(self, obs: Observation, X_WC: np.ndarray) -> bool:
+        """Move the held pose with the hand; whether it was moved. The hand no longer holds the object
+        when it has gone, or when it would bring the object out into view (where it is not seen)."""
+        shift = self.carry.follow(obs, X_WC)
+        if shift is None:
+            self.carry = None
+            return False
+        X_WO = self.history[-1].copy()
+        X_WO[:3, 3] += shift  # a hidden object's turn cannot be seen: only the grip's shift is followed
+        fit, _, _ = self._judge(obs, invert(X_WC) @ X_WO)
+        carry, config = self.carry, self.config.carry
+        carry.least_visible = min(carry.least_visible, self.visible)
+        reach = float(np.linalg.norm(carry.grip_W - carry.start_W))
+        if reach >= carry.farthest[0]:
+            carry.farthest = (reach, X_WO)
+        # Let go: the hand heads back the way it came, or would bring the object out into view where it
+        # is not seen. What goes into hiding is not taken out unseen: the object stays where the hand
+        # had taken it farthest, which is where it let go.
+        back = reach < carry.farthest[0] - config.back_m
+        out = self.visible > carry.least_visible + config.reemerge and fit < self.config.recover
+        if back or out:
+            self.carry = None
+            self.history[-1] = carry.farthest[1]
+            return False
+        self.history[-1] = X_WO
+        return True

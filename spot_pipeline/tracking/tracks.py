@@ -24,6 +24,7 @@ class Track:
     X_WO: np.ndarray  # (N, 4, 4)
     confidence: np.ndarray  # (N,)
     status: np.ndarray  # (N,) str: tracked, lost, reinit
+    carried: np.ndarray  # (N,) bool: lost from view, the pose follows the hand that holds the object
 
 
 def poses_from_columns(columns: dict, prefix: str = "") -> np.ndarray:
@@ -49,5 +50,6 @@ def read_tracks(path: Path) -> dict[str, Track]:
             X_WO=poses_from_columns(part, "w"),
             confidence=part["confidence"].astype(np.float64),
             status=part["status"].astype(str),
+            carried=part["carried"].astype(bool) if "carried" in part else np.zeros(len(rows), bool),
         )
     return out

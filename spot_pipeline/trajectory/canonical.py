@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -55,12 +57,27 @@ def robust_target(
     """
     out = X_WT.copy()
     moving = np.ones(len(X_WT), bool)
-    for start, end in static_runs(X_WT, good, tol_m, np.inf, min_frames):
+    runs = static_runs(X_WT, good, tol_m, np.inf, min_frames)
+    for start, end in runs:
         held = static_runs(X_WT[start:end], good[start:end], tol_m, tol_rad, min(min_frames, end - start))
         a, b = max(held, key=lambda run: run[1] - run[0]) if held else (0, end - start)
         inside = np.arange(start + a, start + b)[good[start + a : start + b]]
         out[start:end] = average_pose(X_WT[inside])
         moving[start:end] = False
+    # A stretch shorter than a run that leaves the target where it was (or ends the video) is the
+    # estimate wavering, not the target moving: it keeps the pose of the run beside it.
+    edges = [(0, 0), *runs, (len(X_WT), len(X_WT))]
+    for (_, gap_start), (gap_end, _) in itertools.pairwise(edges):
+        if not 0 < gap_end - gap_start < min_frames or len(runs) == 0:
+            continue
+        before = out[gap_start - 1] if gap_start > 0 else None
+        after = out[gap_end] if gap_end < len(X_WT) else None
+        if before is not None and after is not None:
+            apart = np.linalg.norm(before[:3, 3] - after[:3, 3])
+            if apart > tol_m or rotation_distance(before[None, :3, :3], after[None, :3, :3])[0] > tol_rad:
+                continue  # a quick move from one place to another
+        out[gap_start:gap_end] = before if before is not None else after
+        moving[gap_start:gap_end] = False
     return out, moving
 
 

@@ -112,3 +112,23 @@ def speeds(X: np.ndarray, fps: float, window: int = 9, order: int = 2) -> tuple[
     linear = np.einsum("nw,nwk->nk", coeffs, X[index, :3, 3]) * fps
     angular = np.einsum("nw,nwk->nk", coeffs, _relative_rotvecs(X[:, :3, :3], index)) * fps
     return np.linalg.norm(linear, axis=1), np.linalg.norm(angular, axis=1)
+
+
+def settle_carried(X: np.ndarray, carried: np.ndarray) -> np.ndarray:
+    """Poses (N, 4, 4) with each run of carried frames (a hidden object following its hand) held, after
+    its farthest point from where the run began, at that point: the hand lets go where it took the
+    object farthest, and what follows is the hand leaving."""
+    out = X.copy()
+    n, i = len(X), 0
+    while i < n:
+        if not carried[i]:
+            i += 1
+            continue
+        end = i
+        while end < n and carried[end]:
+            end += 1
+        reach = np.linalg.norm(X[i:end, :3, 3] - X[i, :3, 3], axis=1)
+        farthest = i + int(np.argmax(reach))
+        out[farthest:end] = X[farthest]
+        i = end
+    return out

@@ -1,0 +1,108 @@
+"""Following a hidden object by the hand that holds it: a plate slid into an oven or a pot lowered into a
+vase vanishes behind the target while the hand that moves it stays in view."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from spot_pipeline.tracking.model import Observation
+
+
+@dataclass
+class CarryConfig:
+    """Which observed points are the hand, and how far it may move the object per frame."""
+
+    in_front_m: float = 0.015  # a point this far in front of the object's rendered surface hides it
+    explained_m: float = 0.01  # a point this close to another tracked object's rendered surface is it
+    radius_m: float = 0.06  # the hand's points are looked for this close to the grip
+    min_points: int = 30  # fewer points than this are no hand
+    max_step_m: float = 0.04  # a grip that moves farther in one frame has been lost, not followed
+    fresh_frames: int = 3  # a grip seen longer ago than this does not start a carry
+    min_speed_m: float = 0.002  # per frame: an object at rest when it vanished is not being carried
+    partly_hidden: float = 0.85  # below this unhidden share a held object's motion is taken from the hand
+    prefer_hand: float = 0.02  # ... unless starting from the usual prediction fits better by this
+    back_m: float = 0.01  # a hand this much nearer to where the carry began than it got is going back
+    reemerge: float = 0.1  # a carried object whose unhidden share grows this much, unseen, is let go
+
+
+def _to_world(points_C: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
+    return points_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+
+
+def _unexplained(obs: Observation, depth: np.ndarray, explained_m: float) -> np.ndarray:
+    """(H, W) bool: valid pixels whose depth no other tracked object's rendered surface accounts for."""
+    if obs.occluder is None:
+        return obs.valid
+    other = (obs.occluder > 0) & (np.abs(depth - obs.occluder) < explained_m)
+    return obs.valid & ~other
+
+
+def grip_points(obs: Observation, rendered: np.ndarray, X_WC: np.ndarray, config: CarryConfig) -> np.ndarray:
+    """(M, 3) world points of what covers the object in front of it and is no other tracked object:
+    the hand holding it, where one does."""
+    depth = obs.depth
+    cover = (
+        (rendered > 0) & (depth < rendered - config.in_front_m) & _unexplained(obs, depth, config.explained_m)
+    )
+    return _to_world(obs.points_C[cover], X_WC)
+
+
+class HandCarry:
+    """The grip of a hand on a hidden object, followed from frame to frame by ICP of the points near it."""
+
+    def __init__(self, grip_W: np.ndarray, obs: Observation, X_WC: np.ndarray, config: CarryConfig) -> None:
+        self.config = config
+        self.grip_W = np.asarray(grip_W, np.float64)  # (3,)
+        self.points_W = self._near_grip(obs, X_WC, config.radius_m + config.max_step_m)
+        self.least_visible = 1.0  # the smallest unhidden share of the object while carried
+        self.start_W = self.grip_W.copy()
+        self.farthest: tuple[float, np.ndarray | None] = (0.0, None)  # (grip's reach, X_WO there)
+
+    def _near_grip(self, obs: Observation, X_WC: np.ndarray, radius: float) -> np.ndarray:
+        """(M, 3) world points within `radius` of the grip that no other tracked object accounts for."""
+        keep = _unexplained(obs, obs.depth, self.config.explained_m)
+        points = _to_world(obs.points_C[keep], X_WC)
+        return points[np.linalg.norm(points - self.grip_W, axis=1) < radius]
+
+    def follow(self, obs: Observation, X_WC: np.ndarray) -> np.ndarray | None:
+        """(3,) how far the grip moved in the world since the last frame; None once there is no hand to
+        follow (too few points, or a jump no hand makes in one frame)."""
+        config = self.config
+        previous = self.points_W
+        if len(previous) < config.min_points:
+            return None
+        # This frame's points near the grip are registered onto the last frame's, kept wider by one
+        # frame's reach: a hand going into hiding only loses points, so each of this frame's has a match.
+        current = self._near_grip(obs, X_WC, config.radius_m)
+        if len(current) < config.min_points:
+            return None
+        source, target = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+        source.points = o3d.utility.Vector3dVector(current)
+        target.points = o3d.utility.Vector3dVector(previous)
+        # The start: how far the middle of what lies near the grip moved (exact for a hand wholly near it).
+        before = previous[np.linalg.norm(previous - self.grip_W, axis=1) < config.radius_m]
+        start = np.eye(4)
+        if len(before) >= config.min_points:
+            start[:3, 3] = before.mean(axis=0) - current.mean(axis=0)  # this frame's onto the last's
+        # Tight convergence: a face sliding along itself moves ICP's estimate only a little per iteration.
+        result = o3d.pipelines.registration.registration_icp(
+            source,
+            target,
+            config.max_step_m / 2,
+            start,
+            o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+            o3d.pipelines.registration.ICPConvergenceCriteria(1e-9, 1e-9, max_iteration=60),
+        )
+        if result.fitness < 0.5:
+            return None
+        motion = np.linalg.inv(result.transformation)  # last frame's points onto this frame's
+        moved = motion[:3, :3] @ self.grip_W + motion[:3, 3]
+        shift = moved - self.grip_W
+        if np.linalg.norm(shift) > config.max_step_m:
+            return None
+        self.grip_W = moved
+        self.points_W = self._near_grip(obs, X_WC, config.radius_m + config.max_step_m)
+        return shift
