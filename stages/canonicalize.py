@@ -36,6 +36,7 @@ class Params:
     """Which frames to trust, how much to smooth, and when the target or the source moves."""
 
     min_confidence: float = 0.5  # frames tracked with less are rejected and bridged
+    seen_confidence: float = 0.8  # a hidden object keeps the turn it was last seen with this confidence
     jump_m: float = 0.03  # a frame this far (or jump_deg) from its neighbours' median is a spike
     jump_deg: float = 15.0
     smooth_window: int = 9  # Savitzky–Golay window (frames) and polynomial order
@@ -72,7 +73,9 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
     if params.upright_target:
         bounds = trimesh.load(inputs["reconstruct"][target.object].path / "mesh.ply", force="mesh").bounds
         X_WT, flipped = turn_upright(X_WT, (float(bounds[0, 2]), float(bounds[1, 2])))
-    X_WS = bridge(settle_carried(source.X_WO, source.carried), good_s)
+    X_WS = bridge(
+        settle_carried(source.X_WO, source.carried, source.confidence, params.seen_confidence), good_s
+    )
     X_TS_raw = source_in_target(X_WT, source.X_WO)
     X_TS = savgol_se3(source_in_target(X_WT, X_WS), params.smooth_window, params.smooth_order)
     X_WS_smooth = savgol_se3(X_WS, params.smooth_window, params.smooth_order)

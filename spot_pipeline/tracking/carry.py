@@ -25,6 +25,7 @@ class CarryConfig:
     partly_hidden: float = 0.85  # below this unhidden share a held object's motion is taken from the hand
     prefer_hand: float = 0.02  # ... unless starting from the usual prediction fits better by this
     back_m: float = 0.01  # a hand this much nearer to where the carry began than it got is going back
+    icp_iterations: int = 30
     reemerge: float = 0.1  # a carried object whose unhidden share grows this much, unseen, is let go
 
 
@@ -32,12 +33,12 @@ def _to_world(points_C: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
     return points_C @ X_WC[:3, :3].T + X_WC[:3, 3]
 
 
-def _unexplained(obs: Observation, depth: np.ndarray, explained_m: float) -> np.ndarray:
-    """(H, W) bool: valid pixels whose depth no other tracked object's rendered surface accounts for."""
-    if obs.occluder is None:
-        return obs.valid
-    other = (obs.occluder > 0) & (np.abs(depth - obs.occluder) < explained_m)
-    return obs.valid & ~other
+def _unexplained(depth: np.ndarray, occluder: np.ndarray | None, explained_m: float) -> np.ndarray:
+    """Valid pixels of a depth image whose depth no other tracked object's rendered surface accounts for."""
+    keep = depth > 0
+    if occluder is not None:
+        keep &= ~((occluder > 0) & (np.abs(depth - occluder) < explained_m))
+    return keep
 
 
 def grip_points(obs: Observation, rendered: np.ndarray, X_WC: np.ndarray, config: CarryConfig) -> np.ndarray:
@@ -45,26 +46,54 @@ def grip_points(obs: Observation, rendered: np.ndarray, X_WC: np.ndarray, config
     the hand holding it, where one does."""
     depth = obs.depth
     cover = (
-        (rendered > 0) & (depth < rendered - config.in_front_m) & _unexplained(obs, depth, config.explained_m)
+        (rendered > 0)
+        & (depth < rendered - config.in_front_m)
+        & _unexplained(depth, obs.occluder, config.explained_m)
     )
     return _to_world(obs.points_C[cover], X_WC)
 
 
 class HandCarry:
-    """The grip of a hand on a hidden object, followed from frame to frame by ICP of the points near it."""
+    """The grip of a hand on an object, followed from frame to frame by ICP of the points near it; the
+    object is where it was when the carry began, moved as far as the grip has moved since."""
 
-    def __init__(self, grip_W: np.ndarray, obs: Observation, X_WC: np.ndarray, config: CarryConfig) -> None:
+    def __init__(
+        self, X_WO: np.ndarray, grip_O: np.ndarray, obs: Observation, X_WC: np.ndarray, config: CarryConfig
+    ) -> None:
         self.config = config
-        self.grip_W = np.asarray(grip_W, np.float64)  # (3,)
+        self.X_WO_start = np.array(X_WO, np.float64)
+        self.grip_W = X_WO[:3, :3] @ grip_O + X_WO[:3, 3]  # (3,)
         self.points_W = self._near_grip(obs, X_WC, config.radius_m + config.max_step_m)
         self.least_visible = 1.0  # the smallest unhidden share of the object while carried
         self.start_W = self.grip_W.copy()
         self.farthest: tuple[float, np.ndarray | None] = (0.0, None)  # (grip's reach, X_WO there)
 
+    def pose(self) -> np.ndarray:
+        """(4, 4) X_WO of the object now: its start pose shifted with the grip (the hand's rigid hold,
+        measured from the start, so that a refinement that lagged does not carry its lag on)."""
+        X_WO = self.X_WO_start.copy()
+        X_WO[:3, 3] += self.grip_W - self.start_W
+        return X_WO
+
     def _near_grip(self, obs: Observation, X_WC: np.ndarray, radius: float) -> np.ndarray:
         """(M, 3) world points within `radius` of the grip that no other tracked object accounts for."""
-        keep = _unexplained(obs, obs.depth, self.config.explained_m)
-        points = _to_world(obs.points_C[keep], X_WC)
+        X_CW = np.linalg.inv(X_WC)
+        grip_C = X_CW[:3, :3] @ self.grip_W + X_CW[:3, 3]
+        if grip_C[2] <= radius:
+            return np.zeros((0, 3))
+        # Only the pixels a ball of that radius about the grip can cover.
+        w, h = obs.size
+        reach = radius / (grip_C[2] - radius) * obs.K[0, 0]
+        u, v = (
+            obs.K[0, 0] * grip_C[0] / grip_C[2] + obs.K[0, 2],
+            obs.K[1, 1] * grip_C[1] / grip_C[2] + obs.K[1, 2],
+        )
+        x0, x1 = int(np.clip(u - reach, 0, w)), int(np.clip(u + reach + 1, 0, w))
+        y0, y1 = int(np.clip(v - reach, 0, h)), int(np.clip(v + reach + 1, 0, h))
+        window = (slice(y0, y1), slice(x0, x1))
+        occluder = None if obs.occluder is None else obs.occluder[window]
+        keep = _unexplained(obs.depth[window], occluder, self.config.explained_m)
+        points = _to_world(obs.points_C[window][keep], X_WC)
         return points[np.linalg.norm(points - self.grip_W, axis=1) < radius]
 
     def follow(self, obs: Observation, X_WC: np.ndarray) -> np.ndarray | None:
@@ -74,35 +103,43 @@ class HandCarry:
         previous = self.points_W
         if len(previous) < config.min_points:
             return None
-        # This frame's points near the grip are registered onto the last frame's, kept wider by one
-        # frame's reach: a hand going into hiding only loses points, so each of this frame's has a match.
+        # This frame's points near the grip are matched to the last frame's, kept wider by one frame's
+        # reach: a hand going into hiding only loses points, so each of this frame's has a match.
         current = self._near_grip(obs, X_WC, config.radius_m)
         if len(current) < config.min_points:
             return None
+        # The start: how far the middle of what lies near the grip moved (exact for a hand wholly near it).
+        before = previous[np.linalg.norm(previous - self.grip_W, axis=1) < config.radius_m]
+        offset = (
+            before.mean(axis=0) - current.mean(axis=0) if len(before) >= config.min_points else np.zeros(3)
+        )
         source, target = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
         source.points = o3d.utility.Vector3dVector(current)
         target.points = o3d.utility.Vector3dVector(previous)
-        # The start: how far the middle of what lies near the grip moved (exact for a hand wholly near it).
-        before = previous[np.linalg.norm(previous - self.grip_W, axis=1) < config.radius_m]
+        target.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
         start = np.eye(4)
-        if len(before) >= config.min_points:
-            start[:3, 3] = before.mean(axis=0) - current.mean(axis=0)  # this frame's onto the last's
-        # Tight convergence: a face sliding along itself moves ICP's estimate only a little per iteration.
+        start[:3, 3] = offset
         result = o3d.pipelines.registration.registration_icp(
             source,
             target,
             config.max_step_m / 2,
             start,
-            o3d.pipelines.registration.TransformationEstimationPointToPoint(),
-            o3d.pipelines.registration.ICPConvergenceCriteria(1e-9, 1e-9, max_iteration=60),
+            o3d.pipelines.registration.TransformationEstimationPointToPlane(
+                o3d.pipelines.registration.TukeyLoss(k=0.005)
+            ),
+            o3d.pipelines.registration.ICPConvergenceCriteria(
+                1e-9, 1e-9, max_iteration=config.icp_iterations
+            ),
         )
         if result.fitness < 0.5:
             return None
-        motion = np.linalg.inv(result.transformation)  # last frame's points onto this frame's
-        moved = motion[:3, :3] @ self.grip_W + motion[:3, 3]
-        shift = moved - self.grip_W
+        motion = np.linalg.inv(result.transformation)
+        moved_grip = motion[:3, :3] @ self.grip_W + motion[:3, 3]
+        offset = self.grip_W - moved_grip
+        shift = -offset  # this frame's points came from the last frame's by the opposite shift
         if np.linalg.norm(shift) > config.max_step_m:
             return None
+        moved = self.grip_W + shift
         self.grip_W = moved
         self.points_W = self._near_grip(obs, X_WC, config.radius_m + config.max_step_m)
         return shift

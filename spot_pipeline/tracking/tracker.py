@@ -19,6 +19,7 @@ from spot_pipeline.tracking.score import confidence, score_poses
 from spot_pipeline.tracking.spin import best_spin, symmetry_axis
 
 TRACKED, LOST, REINIT = "tracked", "lost", "reinit"
+SAME_START_M = 0.002  # refinements started this close end in the same place: one is enough
 
 
 @dataclass
@@ -220,7 +221,8 @@ class ObjectTracker:
                 return TrackStep(X_CO_pred, X_WC @ X_CO_pred, 0.0, LOST, rendered, carried)
         X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
         fit, judged, rendered = self._judge(obs, X_CO, strict=self.status == LOST)
-        if X_CO_hand is not None:
+        apart = X_CO_hand is not None and np.linalg.norm(X_CO_hand[:3, 3] - X_CO_pred[:3, 3]) > SAME_START_M
+        if apart:
             # Sliding into hiding, what is left in view may not say how far the object went (a plate's
             # face as it enters the oven): where the evidence cannot tell, the hand that holds it does.
             X_CO_h = refine(obs, self.obj, X_CO_hand, config.refine).X_CO
@@ -304,7 +306,7 @@ class ObjectTracker:
             self.grip_frame = self.frames
 
     def _hand_prediction(self, obs: Observation, X_WC: np.ndarray) -> np.ndarray | None:
-        """X_CO moved on by the hand's last step when the object, moving with a hand on it, is partly
+        """X_CO where the hand has taken the object when the object, moving with a hand on it, is partly
         hidden; None otherwise (or when the hand is not found)."""
         if self.carry is None:
             if self.last_frame is None or self.reported_visible >= self.config.carry.partly_hidden:
@@ -313,13 +315,10 @@ class ObjectTracker:
             self._start_carry(last_obs, last_X_WC, invert(last_X_WC) @ self.history[-1])
             if self.carry is None:
                 return None
-        shift = self.carry.follow(obs, X_WC)
-        if shift is None:
+        if self.carry.follow(obs, X_WC) is None:
             self.carry = None
             return None
-        X_WO = self.history[-1].copy()
-        X_WO[:3, 3] += shift
-        return invert(X_WC) @ X_WO
+        return invert(X_WC) @ self.carry.pose()
 
     def _start_carry(self, obs: Observation, X_WC: np.ndarray, X_CO: np.ndarray) -> None:
         """Start following the hand on an object that is moving with a hand on it."""
@@ -328,18 +327,15 @@ class ObjectTracker:
             return
         if max(self.frames - self.grip_frame, self.frames - self.moving_frame) > config.fresh_frames:
             return
-        X_WO = X_WC @ X_CO
-        self.carry = HandCarry(X_WO[:3, :3] @ self.grip_S + X_WO[:3, 3], obs, X_WC, config)
+        self.carry = HandCarry(X_WC @ X_CO, self.grip_S, obs, X_WC, config)
 
     def _carry_on(self, obs: Observation, X_WC: np.ndarray) -> bool:
         """Move the held pose with the hand; whether it was moved. The hand no longer holds the object
         when it has gone, or when it would bring the object out into view (where it is not seen)."""
-        shift = self.carry.follow(obs, X_WC)
-        if shift is None:
+        if self.carry.follow(obs, X_WC) is None:
             self.carry = None
             return False
-        X_WO = self.history[-1].copy()
-        X_WO[:3, 3] += shift  # a hidden object's turn cannot be seen: only the grip's shift is followed
+        X_WO = self.carry.pose()  # a hidden object's turn cannot be seen: only the grip's shift is followed
         fit, _, _ = self._judge(obs, invert(X_WC) @ X_WO)
         carry, config = self.carry, self.config.carry
         carry.least_visible = min(carry.least_visible, self.visible)

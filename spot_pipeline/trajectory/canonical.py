@@ -45,6 +45,9 @@ def static_runs(
     return runs
 
 
+WAVER_RUNS = 4  # a target's estimate away and back within this many shortest runs did not move
+
+
 def robust_target(
     X_WT: np.ndarray, good: np.ndarray, tol_m: float, tol_rad: float, min_frames: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -64,11 +67,14 @@ def robust_target(
         inside = np.arange(start + a, start + b)[good[start + a : start + b]]
         out[start:end] = average_pose(X_WT[inside])
         moving[start:end] = False
-    # A stretch shorter than a run that leaves the target where it was (or ends the video) is the
-    # estimate wavering, not the target moving: it keeps the pose of the run beside it.
+    # A stretch that leaves the target where it was, or a short one that ends the video, is the estimate
+    # wavering (the source in front of it, the view leaving it), not the target moving: it keeps the
+    # pose of the run beside it. Only a stretch of a few runs' length is taken for wavering.
     edges = [(0, 0), *runs, (len(X_WT), len(X_WT))]
     for (_, gap_start), (gap_end, _) in itertools.pairwise(edges):
-        if not 0 < gap_end - gap_start < min_frames or len(runs) == 0:
+        at_end = gap_start == 0 or gap_end == len(X_WT)
+        longest = min_frames if at_end else WAVER_RUNS * min_frames
+        if not 0 < gap_end - gap_start < longest or len(runs) == 0:
             continue
         before = out[gap_start - 1] if gap_start > 0 else None
         after = out[gap_end] if gap_end < len(X_WT) else None

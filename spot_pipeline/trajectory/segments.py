@@ -25,8 +25,10 @@ class SegmentConfig:
     move_m: float = 0.02  # the source has surely moved once this far from where it rested
     move_deg: float = 45.0  # ... or turned this far; a rest holds no turn farther than this from its end
     still_m_s: float = 0.03  # below this speed it is at rest
-    settle_m: float = 0.005  # after the release the source stays this close (and settle_deg) to its rest
-    settle_deg: float = 15.0
+    # After the release the source stays this close (and settle_deg) to its rest. The turn is loose: the
+    # estimate of a resting mug turns as the leaving hand uncovers its handle.
+    settle_m: float = 0.005
+    settle_deg: float = 45.0
     rest_frames: int = 8  # frames that define a rest pose (and the shortest rest at the video's end)
     min_rest_s: float = 3.0  # a rest this long ends a manipulation; a shorter pause (a pour) does not
     blip_frames: int = 3  # a rest broken by this few moving frames (tracking noise) is still a rest
