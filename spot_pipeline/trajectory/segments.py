@@ -13,6 +13,7 @@ from spot_pipeline.trajectory.filters import speeds
 
 SPEED_WINDOW = 9  # frames of the Savitzky–Golay derivative
 NOISE_MARGIN = 1.5  # a pace within this factor of the resting pace is noise, not slowing down
+MIN_PACE = 0.5  # and so is one under this share of the still speed (a held, hidden object rests exactly)
 
 
 @dataclass
@@ -62,8 +63,10 @@ def find_segments(
         rest_start, rest_end = _release(X_TS, still_target, moved, fps, config)
         release = min(_settled(X_TS, rest_start, rest_end, config), rest_end - 1)
         # Still slowing down: on to where the pace reaches the rest's own noise.
-        floor = NOISE_MARGIN * float(
-            np.median(pace_target[max(rest_end - config.rest_frames, rest_start) : rest_end])
+        floor = max(
+            NOISE_MARGIN
+            * float(np.median(pace_target[max(rest_end - config.rest_frames, rest_start) : rest_end])),
+            MIN_PACE,
         )
         while (
             release < rest_end - 1
