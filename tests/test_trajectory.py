@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from spot_pipeline.geometry import invert, make_pose, rotation_distance
 from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
 from spot_pipeline.trajectory.canonical import robust_target
-from spot_pipeline.trajectory.filters import bridge, reject_outliers, savgol_se3, speeds
+from spot_pipeline.trajectory.filters import bridge, reject_outliers, savgol_se3, settle_carried, speeds
 from spot_pipeline.trajectory.keyframes import KeyframeConfig, end_state, keyframes
 from spot_pipeline.trajectory.segments import find_segments
 
@@ -78,6 +78,22 @@ def test_a_still_target_whose_estimate_wavers_at_the_end_keeps_its_pose():
     positions[142:, 0] = np.linspace(0.005, 0.03, 8)
     used, moving = robust_target(_noisy(_path(positions), rng), np.ones(150, bool), 0.015, np.radians(5), 15)
     assert not moving.any() and np.linalg.norm(used[:, :3, 3], axis=1).max() < 0.002
+
+
+def test_a_carried_run_keeps_the_turn_last_seen_and_stays_where_the_hand_let_go():
+    """Frames 0–19 seen, 20–24 vanishing (the estimate tilting), 25–59 carried 10 cm in, then the grip
+    jitters at the end and heads back 4 cm: the run holds the turn seen and stops where it arrived."""
+    x = np.r_[
+        np.linspace(0, 0.05, 25), np.linspace(0.05, 0.15, 20), np.full(6, 0.15), 0.15 - np.arange(9) * 0.005
+    ]
+    x[45:51] += [0.002, -0.001, 0.003, 0.0, 0.001, -0.002]
+    tilted = _path(np.stack([x, 0 * x, 0 * x], 1), np.r_[np.zeros(20), np.radians(np.linspace(2, 10, 40))])
+    confidence = np.r_[np.full(20, 0.9), np.linspace(0.7, 0.5, 5), np.zeros(35)]
+    carried = np.r_[np.zeros(25, bool), np.ones(35, bool)]
+    out = settle_carried(tilted, carried, confidence, 0.8)
+    assert np.allclose(out[:20], tilted[:20])
+    assert np.degrees(rotation_distance(out[20:, :3, :3], np.eye(3)[None])).max() < 1e-6
+    assert np.allclose(out[45:, 0, 3], 0.15, atol=0.0051) and np.allclose(out[:45, :3, 3], tilted[:45, :3, 3])
 
 
 def test_keyframes_follow_the_distance_and_stop_rules():
