@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
+from scipy.spatial import cKDTree
 
 from spot_pipeline.tracking.model import Observation
 
@@ -26,6 +26,7 @@ class CarryConfig:
     prefer_hand: float = 0.02  # ... unless starting from the usual prediction fits better by this
     back_m: float = 0.01  # a hand this much nearer to where the carry began than it got is going back
     icp_iterations: int = 30
+    tukey_m: float = 0.005  # the ICP's Tukey width: points farther off their partner's plane do not pull
     reemerge: float = 0.1  # a carried object whose unhidden share grows this much, unseen, is let go
 
 
@@ -51,6 +52,40 @@ def grip_points(obs: Observation, rendered: np.ndarray, X_WC: np.ndarray, config
         & _unexplained(depth, obs.occluder, config.explained_m)
     )
     return _to_world(obs.points_C[cover], X_WC)
+
+
+def _normals(points: np.ndarray, neighbours: int = 12) -> np.ndarray:
+    """(M, 3) unit normals of a point cloud (M, 3): the least spread direction of each point's neighbours."""
+    _, index = cKDTree(points).query(points, k=min(neighbours, len(points)))
+    around = points[index] - points[index].mean(axis=1, keepdims=True)  # (M, k, 3)
+    _, vectors = np.linalg.eigh(np.einsum("mki,mkj->mij", around, around))
+    return vectors[:, :, 0]
+
+
+def _point_to_plane_shift(
+    points: np.ndarray, onto: np.ndarray, start: np.ndarray, config: CarryConfig
+) -> np.ndarray | None:
+    """(3,) translation that lays points (M, 3) on the surface through `onto` (K, 3): a point-to-plane
+    ICP with Tukey weights, translation only; None when too few points find a partner.
+
+    Open3D's ICP would do, but its threads make the result differ from run to run, and a cached
+    pipeline must give the same tracks twice."""
+    tree, normals = cKDTree(onto), _normals(onto)
+    offset = np.array(start, np.float64)
+    for _ in range(config.icp_iterations):
+        distance, match = tree.query(points + offset, distance_upper_bound=config.max_step_m / 2)
+        paired = np.isfinite(distance)
+        if paired.mean() < 0.5:
+            return None
+        n = normals[match[paired]]  # (P, 3)
+        residual = np.einsum("pi,pi->p", n, onto[match[paired]] - points[paired] - offset)  # (P,)
+        weight = np.clip(1 - (residual / config.tukey_m) ** 2, 0, None) ** 2
+        normal_matrix = (n * weight[:, None]).T @ n + 1e-6 * np.eye(3)
+        step = np.linalg.solve(normal_matrix, (n * weight[:, None]).T @ residual)
+        offset += step
+        if np.linalg.norm(step) < 1e-4:
+            break
+    return offset
 
 
 class HandCarry:
@@ -113,29 +148,9 @@ class HandCarry:
         offset = (
             before.mean(axis=0) - current.mean(axis=0) if len(before) >= config.min_points else np.zeros(3)
         )
-        source, target = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
-        source.points = o3d.utility.Vector3dVector(current)
-        target.points = o3d.utility.Vector3dVector(previous)
-        target.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
-        start = np.eye(4)
-        start[:3, 3] = offset
-        result = o3d.pipelines.registration.registration_icp(
-            source,
-            target,
-            config.max_step_m / 2,
-            start,
-            o3d.pipelines.registration.TransformationEstimationPointToPlane(
-                o3d.pipelines.registration.TukeyLoss(k=0.005)
-            ),
-            o3d.pipelines.registration.ICPConvergenceCriteria(
-                1e-9, 1e-9, max_iteration=config.icp_iterations
-            ),
-        )
-        if result.fitness < 0.5:
+        offset = _point_to_plane_shift(current, previous, offset, config)
+        if offset is None:
             return None
-        motion = np.linalg.inv(result.transformation)
-        moved_grip = motion[:3, :3] @ self.grip_W + motion[:3, 3]
-        offset = self.grip_W - moved_grip
         shift = -offset  # this frame's points came from the last frame's by the opposite shift
         if np.linalg.norm(shift) > config.max_step_m:
             return None
