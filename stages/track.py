@@ -17,7 +17,7 @@ from spot_pipeline import progress, viz
 from spot_pipeline.camera import backproject
 from spot_pipeline.capture import Capture
 from spot_pipeline.errors import InputError
-from spot_pipeline.geometry import invert, pose_to_quat
+from spot_pipeline.geometry import invert, pose_from_quat, pose_to_quat
 from spot_pipeline.segment.detect import redetect
 from spot_pipeline.segment.match import ObjectTemplate
 from spot_pipeline.tracking.baselines import IcpTracker, PointTracker
@@ -125,6 +125,8 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
 
             step = tracker.step(obs, frame.X_WC, find)
             seconds[role] += time.perf_counter() - started
+            if getattr(step, "retract", None):
+                _take_back(rows, role, *step.retract)
             steps[role] = step
             rows.append(_row(frame, role, objects[role].name, step))
             masks[role].append(np.packbits(step.rendered > 0, axis=-1))
@@ -188,6 +190,26 @@ def _make_tracker(params: Params, obj: TrackedObject, X_WO: np.ndarray, register
         return PointTracker(obj, X_WO)
     return ObjectTracker(
         obj, X_WO, TrackConfig(lose=params.lose, recover=params.recover, register=register_config)
+    )
+
+
+def _take_back(rows: list[dict], role: str, count: int, X_WO: np.ndarray) -> None:
+    """Put the last `count` rows of a role at the world pose X_WO, no longer carried: they followed a
+    hand that had let go."""
+    mine = [r for r in rows if r["role"] == role][-count:] if count > 0 else []
+    wq, wt = pose_to_quat(X_WO)
+    for row in mine:
+        X_WC = _pose_of(row, "w") @ invert(_pose_of(row, ""))
+        q, t = pose_to_quat(invert(X_WC) @ X_WO)
+        row.update(zip(POSE_COLUMNS, [*t, *q], strict=True))
+        row.update(zip(("w" + c for c in POSE_COLUMNS), [*wt, *wq], strict=True))
+        row["carried"] = False
+
+
+def _pose_of(row: dict, prefix: str) -> np.ndarray:
+    return pose_from_quat(
+        np.array([row[prefix + c] for c in POSE_COLUMNS[3:]]),
+        np.array([row[prefix + c] for c in POSE_COLUMNS[:3]]),
     )
 
 

@@ -101,7 +101,8 @@ class HandCarry:
         self.points_W = self._near_grip(obs, X_WC, config.radius_m + config.max_step_m)
         self.least_visible = 1.0  # the smallest unhidden share of the object while carried
         self.start_W = self.grip_W.copy()
-        self.farthest: tuple[float, np.ndarray | None] = (0.0, None)  # (grip's reach, X_WO there)
+        self.farthest: tuple = (0.0, self.X_WO_start, -1)  # (grip's reach, X_WO there, frame)
+        self.most_hidden: tuple = (self.X_WO_start, -1)  # (X_WO, frame) where least of it was unhidden
 
     def pose(self) -> np.ndarray:
         """(4, 4) X_WO of the object now: its start pose shifted with the grip (the hand's rigid hold,

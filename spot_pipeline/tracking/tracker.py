@@ -62,6 +62,8 @@ class TrackStep:
     status: str
     rendered: np.ndarray  # (H, W) rendered z-depth at the reported pose (0 off the object)
     carried: bool = False  # lost from view, the pose follows the hand that holds it
+    # (n, X_WO): the n frames before this one were the hand leaving, not the object: it stayed at X_WO
+    retract: tuple[int, np.ndarray] | None = None
 
 
 def _perturbations(seed: int = 0) -> list[np.ndarray]:
@@ -108,6 +110,7 @@ class ObjectTracker:
         self.grip_frame = -1
         self.moving_frame = -1  # the last frame the tracked object was seen moving
         self.carry: HandCarry | None = None
+        self.retract: tuple[int, np.ndarray] | None = None  # (last frames to take back, X_WO for them)
         self.last_frame: tuple[Observation, np.ndarray] | None = None  # (observation, X_WC)
         self.reported_visible = 1.0  # the unhidden share at the last reported pose
 
@@ -210,6 +213,7 @@ class ObjectTracker:
             X_CO_hand = self._hand_prediction(obs, X_WC)
         elif self.carry is not None:
             carried = self._carry_on(obs, X_WC)
+        retract, self.retract = self.retract, None
         X_CO_pred = X_CW @ self._predict()
         if self.status == LOST and self.hidden and (self.lost_frames + 1) % config.search_every_max:
             # Lost behind something nearer: only a look at the held pose until it may be seen again
@@ -218,7 +222,7 @@ class ObjectTracker:
             if self.hidden:
                 self.lost_frames += 1
                 self.frames += 1
-                return TrackStep(X_CO_pred, X_WC @ X_CO_pred, 0.0, LOST, rendered, carried)
+                return TrackStep(X_CO_pred, X_WC @ X_CO_pred, 0.0, LOST, rendered, carried, retract)
         X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
         fit, judged, rendered = self._judge(obs, X_CO, strict=self.status == LOST)
         apart = X_CO_hand is not None and np.linalg.norm(X_CO_hand[:3, 3] - X_CO_pred[:3, 3]) > SAME_START_M
@@ -295,7 +299,7 @@ class ObjectTracker:
                     self.moving_frame = self.frames
         # After a re-initialisation the jump from the held pose is no motion to carry forward.
         self.history = [X_WO] if status == REINIT else [*self.history[-1:], X_WO]
-        return TrackStep(X_CO, X_WO, float(fit if judged else 0.0), status, rendered, carried)
+        return TrackStep(X_CO, X_WO, float(fit if judged else 0.0), status, rendered, carried, retract)
 
     def _note_grip(self, obs: Observation, X_WC: np.ndarray, X_CO: np.ndarray, rendered: np.ndarray) -> None:
         """Remember where a hand covers the tracked object (its median point, in the object frame)."""
@@ -338,18 +342,22 @@ class ObjectTracker:
         X_WO = self.carry.pose()  # a hidden object's turn cannot be seen: only the grip's shift is followed
         fit, _, _ = self._judge(obs, invert(X_WC) @ X_WO)
         carry, config = self.carry, self.config.carry
-        carry.least_visible = min(carry.least_visible, self.visible)
+        if self.visible <= carry.least_visible:
+            carry.least_visible, carry.most_hidden = self.visible, (X_WO, self.frames)
         reach = float(np.linalg.norm(carry.grip_W - carry.start_W))
         if reach >= carry.farthest[0]:
-            carry.farthest = (reach, X_WO)
+            carry.farthest = (reach, X_WO, self.frames)
         # Let go: the hand heads back the way it came, or would bring the object out into view where it
         # is not seen. What goes into hiding is not taken out unseen: the object stays where the hand
-        # had taken it farthest, which is where it let go.
+        # had taken it farthest or, brought out, where it was most hidden; the frames since then were
+        # the hand leaving, and are taken back.
         back = reach < carry.farthest[0] - config.back_m
         out = self.visible > carry.least_visible + config.reemerge and fit < self.config.recover
         if back or out:
             self.carry = None
-            self.history[-1] = carry.farthest[1]
+            X_WO, frame = carry.farthest[1:] if back else carry.most_hidden
+            self.history[-1] = X_WO
+            self.retract = (self.frames - frame - 1, X_WO)
             return False
         self.history[-1] = X_WO
         return True
