@@ -238,7 +238,11 @@ class ObjectTracker:
                 self.visible = visible
         self.frames += 1
         reported_visible = self.visible
-        if self.status == TRACKED and judged and fit >= config.lose:
+        centre = self.obj.centre_O
+        jump = np.linalg.norm((X_CO[:3, :3] - X_CO_pred[:3, :3]) @ centre + X_CO[:3, 3] - X_CO_pred[:3, 3])
+        # A refinement that lands farther from the prediction than a hand moves an object in a frame
+        # has slid onto something else (the phone whipping away): that is a loss, not a motion.
+        if self.status == TRACKED and judged and fit >= config.lose and jump <= config.max_jump_m:
             status = TRACKED
             spin_due = config.spin_every and self.frames % config.spin_every == 0 and not self.obj.symmetric_z
             if spin_due and fit >= config.recover:
@@ -260,7 +264,7 @@ class ObjectTracker:
             if self.status == TRACKED:
                 self.lost_frames, self.next_search, self.wait = 0, 0, config.search_every
                 self.last_seen = self.history[-1]
-                if self.carry is None:
+                if self.carry is None and self.hidden:  # gone behind something, not out of the picture
                     self._start_carry(obs, X_WC, X_CO_pred)
             else:
                 self.lost_frames += 1
@@ -312,6 +316,11 @@ class ObjectTracker:
     def _hand_prediction(self, obs: Observation, X_WC: np.ndarray) -> np.ndarray | None:
         """X_CO where the hand has taken the object when the object, moving with a hand on it, is partly
         hidden; None otherwise (or when the hand is not found)."""
+        box = self.obj.box(obs.K, invert(X_WC) @ self.history[-1], pad=0.0)
+        w, h = obs.size
+        if box is None or box[0] < 0 or box[1] < 0 or box[2] > w or box[3] > h:
+            self.carry = None  # hidden by the picture's edge, not by something in the scene
+            return None
         if self.carry is None:
             if self.last_frame is None or self.reported_visible >= self.config.carry.partly_hidden:
                 return None
