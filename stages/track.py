@@ -125,7 +125,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
 
             step = tracker.step(obs, frame.X_WC, find)
             seconds[role] += time.perf_counter() - started
-            if getattr(step, "retract", None):
+            if step.retract:
                 _take_back(rows, role, *step.retract)
             steps[role] = step
             rows.append(_row(frame, role, objects[role].name, step))

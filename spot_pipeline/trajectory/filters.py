@@ -123,9 +123,8 @@ def settle_carried(
     """Poses (N, 4, 4) with each run of carried frames (a hidden object following its hand) cleaned: its
     turn, and that of the frames in which it vanished, is the one last seen with at least
     seen_confidence (a hidden object's turn cannot be seen, and as it vanished it was judged on ever
-    less of itself), and after its
-    farthest point from where the run began it stays there (the hand lets go where it took the object
-    farthest; what follows is the hand leaving)."""
+    less of itself), and after its farthest point from where the run began it stays there (the hand
+    lets go where it took the object farthest; what follows is the hand leaving)."""
     out = X.copy()
     n, i = len(X), 0
     while i < n:
