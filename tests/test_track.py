@@ -22,7 +22,7 @@ from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register
 from spot_pipeline.tracking.score import confidence
-from spot_pipeline.tracking.tracker import ObjectTracker
+from spot_pipeline.tracking.tracker import ObjectTracker, TrackConfig
 from stages.track import POSE_COLUMNS, load_masks
 
 INSTANCE = {"source": 2, "target": 3}
@@ -278,3 +278,29 @@ def test_a_hidden_object_follows_the_hand_that_holds_it():
     assert carried[hidden[: len(push)].nonzero()[0]].all()
     assert error[: len(push)].max() < 0.015  # followed while pushed in
     assert error[len(push) :].max() < 0.015  # and left where it was let go
+
+
+def test_a_hand_beside_a_pot_does_not_turn_it_about_its_axis():
+    """A hand touching a pot's side widens its silhouette there; the pull on that edge would turn the pot
+    about its axis, which its depth cannot see, by degrees a frame (a plant spun round while carried)."""
+    pot = trimesh.creation.cylinder(radius=0.05, height=0.12, sections=48)
+    leaf = trimesh.creation.box((0.004, 0.03, 0.03))
+    leaf.apply_translation([0.0, 0.0, 0.075])
+    obj = TrackedObject("pot", trimesh.util.concatenate([pot, leaf]))
+    hand = TrackedObject("hand", trimesh.creation.box((0.03, 0.05, 0.06)))
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    size = (160, 120)
+    X_CO = make_pose(cv2.Rodrigues(np.array([np.pi / 2, 0, 0]))[0], [0.0, 0.0, 0.6])  # standing, seen side-on
+    layers = np.stack(
+        [
+            obj.render_in_image(K, X_CO, size),
+            hand.render_in_image(K, make_pose(t=[0.065, 0.0, 0.6]), size),  # against the right side
+            np.full(size[::-1], 0.9, np.float32),
+        ]
+    )
+    nearest = np.where(layers > 0, layers, np.inf).min(axis=0)
+    obs = Observation(np.where(np.isfinite(nearest), nearest, 0.0).astype(np.float32), K)
+    X = refine(obs, obj, X_CO, TrackConfig().refine).X_CO  # one frame's refinement, as the tracker runs it
+    turn = np.degrees(np.arccos(np.clip((np.trace(X_CO[:3, :3].T @ X[:3, :3]) - 1) / 2, -1, 1)))
+    assert turn < 0.5  # 1.5° without the damping of turns about the axis
+    assert np.linalg.norm(X[:3, 3] - X_CO[:3, 3]) < 0.005

@@ -23,6 +23,8 @@ class CarryConfig:
     fresh_frames: int = 3  # a grip seen longer ago than this does not start a carry
     min_speed_m: float = 0.002  # per frame: an object at rest when it vanished is not being carried
     partly_hidden: float = 0.85  # below this unhidden share a held object's motion is taken from the hand
+    min_framed: float = 0.5  # an object with less of its image box inside the picture is not followed
+    leaving: float = 0.03  # ... nor one whose share inside the picture shrank this much in a frame
     prefer_hand: float = 0.02  # ... unless starting from the usual prediction fits better by this
     back_m: float = 0.01  # a hand this much nearer to where the carry began than it got is going back
     icp_iterations: int = 30

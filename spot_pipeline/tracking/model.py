@@ -8,6 +8,8 @@ from functools import cached_property
 import cv2
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from spot_pipeline.render import MeshRenderer, crop_intrinsics, pixel_rays, square_box
 
@@ -39,6 +41,19 @@ class Observation:
         u = np.clip(np.rint(points_C[:, 0] / z * self.K[0, 0] + self.K[0, 2]), 0, w - 1).astype(np.int64)
         v = np.clip(np.rint(points_C[:, 1] / z * self.K[1, 1] + self.K[1, 2]), 0, h - 1).astype(np.int64)
         return hidden_by(self.occluder[v, u], points_C[:, 2])
+
+
+@dataclass
+class Axis:
+    """A line in the mesh frame: the near-symmetry axis an object is turned about."""
+
+    direction: np.ndarray  # (3,) unit
+    point: np.ndarray  # (3,) a point on it
+
+
+def _mismatch(tree: cKDTree, points: np.ndarray, direction: np.ndarray, point: np.ndarray) -> float:
+    turns = Rotation.from_rotvec(np.outer(np.radians([60, 120, 180]), direction)).as_matrix()
+    return float(np.mean([tree.query((points - point) @ R.T + point)[0].mean() for R in turns]))
 
 
 KNOWN_OCCLUSION_M = 0.005  # a tracked object rendered this far in front of a model point hides it
@@ -76,6 +91,30 @@ class TrackedObject:
         """Largest distance between two surface samples (the ADD-S success scale)."""
         hull = trimesh.convex.convex_hull(self.samples_O).vertices
         return float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
+
+    @cached_property
+    def spin_axis(self) -> Axis:
+        """The axis (mesh frame) about which the surface looks most alike when turned: the axis of a body
+        of revolution, even with a handle or a spout on it.
+
+        Directions tried: the principal axes and the mesh frame's own axes (a handle tilts the principal
+        axes; modellers usually align the frame). The line is then moved off the centroid, which a handle
+        pulls aside, to where the turned surface matches best.
+        """
+        points = self.samples_O[:: max(len(self.samples_O) // 500, 1)]
+        centroid = points.mean(axis=0)
+        _, vectors = np.linalg.eigh(np.cov((points - centroid).T))
+        tree = cKDTree(points)
+        directions = np.concatenate([vectors.T, np.eye(3)])
+        direction = min(directions, key=lambda d: _mismatch(tree, points, d, centroid))
+        u = np.cross(direction, [1.0, 0, 0] if abs(direction[0]) < 0.9 else [0, 1.0, 0])
+        u /= np.linalg.norm(u)
+        w = np.cross(direction, u)
+        point = centroid
+        for step in (0.08 * self.radius, 0.02 * self.radius):
+            grid = [point + a * step * u + b * step * w for a in range(-2, 3) for b in range(-2, 3)]
+            point = min(grid, key=lambda p: _mismatch(tree, points, direction, p))
+        return Axis(direction, point)
 
     @cached_property
     def flips_O(self) -> np.ndarray:

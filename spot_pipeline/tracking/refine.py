@@ -28,6 +28,9 @@ class RefineConfig:
     colour_scale: float = 0.08  # chromaticity difference at which a correspondence's weight falls to 1/e
     min_scale_m: float = 0.004  # floor of the Tukey scale
     damping: float = 0.02  # Tikhonov weight, relative to the data term, on rotation and translation
+    # ... and on turns about the object's near-symmetry axis, which the depth of a body of revolution
+    # cannot see: without it a pot's refinement drifts round and round its axis, a few degrees a frame.
+    spin_damping: float = 0.3
     converged_rad: float = 5e-4  # a step smaller than this in rotation and converged_m in translation ends it
     converged_m: float = 1e-4
 
@@ -164,14 +167,19 @@ def gauss_newton_step(
     centre_C: np.ndarray,
     radius: float,
     damping: float,
+    spin_axis_C: np.ndarray | None = None,
+    spin_damping: float = 0.0,
 ) -> np.ndarray:
-    """One damped point-to-plane step δ = (ω, v): rotation about the object's centre, then translation."""
+    """One damped point-to-plane step δ = (ω, v): rotation about the object's centre, then translation;
+    turns about `spin_axis_C` (3,) are damped more, by `spin_damping`."""
     residual = np.sum(normals_C * (targets_C - points_C), axis=1)  # (M,)
     J = np.concatenate([np.cross(points_C - centre_C, normals_C), normals_C], axis=1)  # (M, 6)
     Jw = J * weights[:, None]
     H = J.T @ Jw
     total = max(weights.sum(), 1.0)
     H += damping * total * np.diag([radius**2] * 3 + [1.0] * 3)
+    if spin_axis_C is not None:
+        H[:3, :3] += spin_damping * total * radius**2 * np.outer(spin_axis_C, spin_axis_C)
     return np.linalg.solve(H, Jw.T @ residual)
 
 
@@ -212,6 +220,7 @@ def refine(
     config = config or RefineConfig()
     rng = rng or np.random.default_rng(0)
     X = np.array(X_CO, np.float64)
+    spin_axis_O = obj.spin_axis.direction if config.spin_damping > 0 else None
     step = 0
     inliers, count, spread = 0, 0, 0.0
     for _ in range(config.renders):
@@ -273,7 +282,15 @@ def refine(
                     rows_T = np.concatenate([targets, pulled[has]])
                     rows_W = np.concatenate([weights, np.full(int(has.sum()), config.silhouette_weight)])
             delta = gauss_newton_step(
-                rows_P, rows_N, rows_T, rows_W, R @ obj.centre_O + t, obj.radius, config.damping
+                rows_P,
+                rows_N,
+                rows_T,
+                rows_W,
+                R @ obj.centre_O + t,
+                obj.radius,
+                config.damping,
+                R @ spin_axis_O if config.spin_damping > 0 else None,
+                config.spin_damping,
             )
             X = apply_step(X, delta, obj.centre_O)
             inliers, count = int((weights > 0).sum()), len(points_O)

@@ -14,7 +14,7 @@ from spot_pipeline.render import crop_intrinsics, square_box
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.score import Comparison, inside_crop, sample_crop, score_poses
-from spot_pipeline.tracking.spin import best_spin, symmetry_axis
+from spot_pipeline.tracking.spin import best_spin
 
 
 @dataclass
@@ -201,7 +201,7 @@ def register(
     # The mask may come from a detector that guessed the turn of a near-symmetric object; the depth
     # and colours around it have the last word.
     if not obj.symmetric_z:
-        turned, _ = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, symmetry_axis(obj))
+        turned, _ = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, obj.spin_axis)
         if turned is not None:
             X_final = refine(masked, obj, turned, config.final).X_CO
     X_final = _best_flip(obs, masked, obj, X_final, box, config)

@@ -2,57 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.render import crop_intrinsics, square_box
-from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.model import Axis, Observation, TrackedObject
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.score import chromaticity, sample_crop
-
-
-@dataclass
-class Axis:
-    """A line in the mesh frame: the near-symmetry axis an object is turned about."""
-
-    direction: np.ndarray  # (3,) unit
-    point: np.ndarray  # (3,) a point on it
-
-
-def _mismatch(tree: cKDTree, points: np.ndarray, direction: np.ndarray, point: np.ndarray) -> float:
-    turns = Rotation.from_rotvec(np.outer(np.radians([60, 120, 180]), direction)).as_matrix()
-    return float(np.mean([tree.query((points - point) @ R.T + point)[0].mean() for R in turns]))
-
-
-def symmetry_axis(obj: TrackedObject) -> Axis:
-    """The axis (mesh frame) about which the surface looks most alike when turned: the axis of a body
-    of revolution, even with a handle or a spout on it (computed once per object).
-
-    Directions tried: the principal axes and the mesh frame's own axes (a handle tilts the principal
-    axes; modellers usually align the frame). The line is then moved off the centroid, which a handle
-    pulls aside, to where the turned surface matches best.
-    """
-    cached = getattr(obj, "_spin_axis", None)
-    if cached is not None:
-        return cached
-    points = obj.samples_O[:: max(len(obj.samples_O) // 500, 1)]
-    centroid = points.mean(axis=0)
-    _, vectors = np.linalg.eigh(np.cov((points - centroid).T))
-    tree = cKDTree(points)
-    directions = np.concatenate([vectors.T, np.eye(3)])
-    direction = min(directions, key=lambda d: _mismatch(tree, points, d, centroid))
-    u = np.cross(direction, [1.0, 0, 0] if abs(direction[0]) < 0.9 else [0, 1.0, 0])
-    u /= np.linalg.norm(u)
-    w = np.cross(direction, u)
-    point = centroid
-    for step in (0.08 * obj.radius, 0.02 * obj.radius):
-        grid = [point + a * step * u + b * step * w for a in range(-2, 3) for b in range(-2, 3)]
-        point = min(grid, key=lambda p: _mismatch(tree, points, direction, p))
-    obj._spin_axis = Axis(direction, point)
-    return obj._spin_axis
 
 
 def spun(X_CO: np.ndarray, axis: Axis, angles: np.ndarray) -> np.ndarray:

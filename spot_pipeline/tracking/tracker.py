@@ -16,7 +16,7 @@ from spot_pipeline.tracking.redetect import colour_candidates, colour_histogram
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.register import RegisterConfig, register
 from spot_pipeline.tracking.score import confidence, score_poses
-from spot_pipeline.tracking.spin import best_spin, symmetry_axis
+from spot_pipeline.tracking.spin import best_spin
 
 TRACKED, LOST, REINIT = "tracked", "lost", "reinit"
 SAME_START_M = 0.002  # refinements started this close end in the same place: one is enough
@@ -98,7 +98,7 @@ class ObjectTracker:
         self.lost_frames = 0
         self.next_search = 0  # lost frames until the next wide search
         self.wait = self.config.search_every
-        self.axis = symmetry_axis(obj)
+        self.axis = obj.spin_axis
         self.colours = colour_histogram(obj)
         self.pending_turn = 0
         self.last_seen = self.history[-1]
@@ -113,6 +113,7 @@ class ObjectTracker:
         self.retract: tuple[int, np.ndarray] | None = None  # (last frames to take back, X_WO for them)
         self.last_frame: tuple[Observation, np.ndarray] | None = None  # (observation, X_WC)
         self.reported_visible = 1.0  # the unhidden share at the last reported pose
+        self.framed = 1.0  # the share of the object's image box inside the picture, at the last pose
 
     def _predict(self) -> np.ndarray:
         if len(self.history) < 2 or self.status == LOST:
@@ -316,10 +317,9 @@ class ObjectTracker:
     def _hand_prediction(self, obs: Observation, X_WC: np.ndarray) -> np.ndarray | None:
         """X_CO where the hand has taken the object when the object, moving with a hand on it, is partly
         hidden; None otherwise (or when the hand is not found)."""
-        box = self.obj.box(obs.K, invert(X_WC) @ self.history[-1], pad=0.0)
-        w, h = obs.size
-        if box is None or box[0] < 0 or box[1] < 0 or box[2] > w or box[3] > h:
-            self.carry = None  # hidden by the picture's edge, not by something in the scene
+        framed, self.framed = self.framed, self._framed_share(obs, invert(X_WC) @ self.history[-1])
+        if self.framed < max(framed - self.config.carry.leaving, self.config.carry.min_framed):
+            self.carry = None  # leaving the picture (the phone turned away), not going behind something
             return None
         if self.carry is None:
             if self.last_frame is None or self.reported_visible >= self.config.carry.partly_hidden:
@@ -332,6 +332,15 @@ class ObjectTracker:
             self.carry = None
             return None
         return invert(X_WC) @ self.carry.pose()
+
+    def _framed_share(self, obs: Observation, X_CO: np.ndarray) -> float:
+        """Share of the object's image box that lies inside the picture."""
+        box = self.obj.box(obs.K, X_CO, pad=0.0)
+        if box is None:
+            return 0.0
+        w, h = obs.size
+        inside = max(min(box[2], w) - max(box[0], 0), 0) * max(min(box[3], h) - max(box[1], 0), 0)
+        return inside / max((box[2] - box[0]) * (box[3] - box[1]), 1e-9)
 
     def _start_carry(self, obs: Observation, X_WC: np.ndarray, X_CO: np.ndarray) -> None:
         """Start following the hand on an object that is moving with a hand on it."""
