@@ -19,6 +19,7 @@ class CarryConfig:
     explained_m: float = 0.01  # a point this close to another tracked object's rendered surface is it
     radius_m: float = 0.06  # the hand's points are looked for this close to the grip
     min_points: int = 30  # fewer points than this are no hand
+    max_points: int = 800  # the hand's points are thinned to about this many (the ICP's cost)
     max_step_m: float = 0.04  # a grip that moves farther in one frame has been lost, not followed
     fresh_frames: int = 3  # a grip seen longer ago than this does not start a carry
     min_speed_m: float = 0.002  # per frame: an object at rest when it vanished is not being carried
@@ -132,7 +133,8 @@ class HandCarry:
         occluder = None if obs.occluder is None else obs.occluder[window]
         keep = _unexplained(obs.depth[window], occluder, self.config.explained_m)
         points = _to_world(obs.points_C[window][keep], X_WC)
-        return points[np.linalg.norm(points - self.grip_W, axis=1) < radius]
+        points = points[np.linalg.norm(points - self.grip_W, axis=1) < radius]
+        return points[:: -(-len(points) // self.config.max_points)] if len(points) else points
 
     def follow(self, obs: Observation, X_WC: np.ndarray) -> np.ndarray | None:
         """(3,) how far the grip moved in the world since the last frame; None once there is no hand to

@@ -117,6 +117,13 @@ def speeds(X: np.ndarray, fps: float, window: int = 9, order: int = 2) -> tuple[
 ARRIVED_M = 0.005  # a carried object this close to the farthest it got has arrived
 
 
+def runs(mask: np.ndarray, start: int = 0) -> list[tuple[int, int]]:
+    """The runs of True in a bool array (N,) from `start` on, as [begin, end) index pairs."""
+    padded = np.concatenate([[False], np.asarray(mask[start:], bool), [False]])
+    edges = np.flatnonzero(padded[1:] != padded[:-1]) + start
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
 def settle_carried(
     X: np.ndarray, carried: np.ndarray, confidence: np.ndarray, seen_confidence: float
 ) -> np.ndarray:
@@ -126,14 +133,7 @@ def settle_carried(
     less of itself), and after its farthest point from where the run began it stays there (the hand
     lets go where it took the object farthest; what follows is the hand leaving)."""
     out = X.copy()
-    n, i = len(X), 0
-    while i < n:
-        if not carried[i]:
-            i += 1
-            continue
-        end = i
-        while end < n and carried[end]:
-            end += 1
+    for i, end in runs(carried):
         seen = np.nonzero((confidence[:i] >= seen_confidence) & ~carried[:i])[0]
         if len(seen):  # from then on, through the frames in which it vanished
             out[seen[-1] + 1 : end, :3, :3] = X[seen[-1], :3, :3]
@@ -141,5 +141,4 @@ def settle_carried(
         reach = np.linalg.norm(X[i:end, :3, 3] - X[i, :3, 3], axis=1)
         farthest = i + int(np.argmax(reach >= reach.max() - ARRIVED_M))
         out[farthest:end] = out[farthest]
-        i = end
     return out

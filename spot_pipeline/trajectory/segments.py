@@ -9,7 +9,7 @@ import numpy as np
 
 from spot_pipeline.geometry import rotation_distance
 from spot_pipeline.trajectory.canonical import average_pose
-from spot_pipeline.trajectory.filters import speeds
+from spot_pipeline.trajectory.filters import runs, speeds
 
 SPEED_WINDOW = 9  # frames of the Savitzky–Golay derivative
 NOISE_MARGIN = 1.5  # a pace within this factor of the resting pace is noise, not slowing down
@@ -87,19 +87,12 @@ def _still(X: np.ndarray, fps: float, config: SegmentConfig) -> tuple[np.ndarray
     # Translation only: the estimated turn of a resting near-symmetric object (a mug whose handle the
     # hand uncovers) swings fast; large turns are caught by the rest pose test instead.
     still = linear <= config.still_m_s
-    out, i, n = still.copy(), 0, len(still)
-    while i < n:
-        if still[i]:
-            i += 1
-            continue
-        end = i
-        while end < n and not still[end]:
-            end += 1
+    out, n = still.copy(), len(still)
+    for i, end in runs(~still):
         # At the ends of the video the one-sided speed estimates are noisy: half a smoothing window more.
         allowed = config.blip_frames if i > 0 and end < n else config.blip_frames + SPEED_WINDOW // 2
         if end - i <= allowed:
             out[i:end] = True
-        i = end
     return out, pace
 
 
@@ -121,14 +114,7 @@ def _release(
     not at rest); else the video's last frame."""
     n = len(still)
     hold = max(round(config.min_rest_s * fps), config.rest_frames)
-    i = moved
-    while i < n:
-        if not still[i]:
-            i += 1
-            continue
-        end = i
-        while end < n and still[end]:
-            end += 1
+    for i, end in runs(still, moved):
         rest = average_pose(X[max(end - config.rest_frames, i) : end])
         turned = np.nonzero(rotation_distance(X[i:end, :3, :3], rest[:3, :3]) > np.radians(config.move_deg))[
             0
@@ -136,7 +122,6 @@ def _release(
         start = i + (int(turned[-1]) + 1 if len(turned) else 0)
         if end - start >= hold or (end == n and end - start >= config.rest_frames):
             return start, end
-        i = end
     return n - 1, n
 
 
