@@ -304,3 +304,29 @@ def test_a_hand_beside_a_pot_does_not_turn_it_about_its_axis():
     turn = np.degrees(np.arccos(np.clip((np.trace(X_CO[:3, :3].T @ X[:3, :3]) - 1) / 2, -1, 1)))
     assert turn < 0.5  # 1.5° without the damping of turns about the axis
     assert np.linalg.norm(X[:3, 3] - X_CO[:3, 3]) < 0.005
+
+
+def test_a_hand_at_the_objects_depth_does_not_stretch_its_outline():
+    """The outline's walk outwards stops at a colour the object does not have: a hand holding a box
+    beside its face, at its depth, would otherwise count as more box and pull the pose 8 mm sideways."""
+    box = trimesh.creation.box((0.08, 0.08, 0.08))
+    box.visual.vertex_colors = [60, 160, 60, 255]
+    obj = TrackedObject("box", box)
+    hand = TrackedObject("hand", trimesh.creation.box((0.02, 0.06, 0.08)))
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    size = (160, 120)
+    X_CO = make_pose(t=[0.0, 0.0, 0.6])
+    layers = np.stack(
+        [
+            obj.render_in_image(K, X_CO, size),
+            hand.render_in_image(K, make_pose(t=[0.05, 0.0, 0.6]), size),  # against the right face
+            np.full(size[::-1], 0.9, np.float32),
+        ]
+    )
+    nearest = np.where(layers > 0, layers, np.inf)
+    rgb = np.array([[60, 160, 60], [230, 180, 150], [120, 120, 120]], np.uint8)[nearest.argmin(axis=0)]
+    obs = Observation(nearest.min(axis=0).astype(np.float32), K, rgb)
+    X = X_CO
+    for _ in range(5):
+        X = refine(obs, obj, X, TrackConfig().refine).X_CO
+    assert np.linalg.norm(X[:3, 3] - X_CO[:3, 3]) < 0.002

@@ -26,6 +26,7 @@ class RefineConfig:
     behind_m: float = 0.03  # observed this far behind the model: background where the model claims object
     silhouette_px: float = 12.0  # farthest a silhouette pull reaches
     colour_scale: float = 0.08  # chromaticity difference at which a correspondence's weight falls to 1/e
+    edge_colour: float = 2.0  # ... and, in colour_scales past the typical one, where an outline's walk ends
     min_scale_m: float = 0.004  # floor of the Tukey scale
     damping: float = 0.02  # Tikhonov weight, relative to the data term, on rotation and translation
     # ... and on turns about the object's near-symmetry axis, which the depth of a body of revolution
@@ -120,12 +121,16 @@ def edge_targets(
     behind_m: float,
     occlusion_m: float,
     max_px: int,
+    chroma: np.ndarray | None = None,
+    colour_tolerance: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """For silhouette points (M, 3) with outward image directions (M, 2): where the observed surface
     ends when walking outwards (the depth jumps far behind), lifted at the point's own depth.
 
     The other half of the silhouette evidence: the object is seen beyond the model's outline.
-    Walks that meet a nearer surface, a hole, or no edge within max_px give no target.
+    Walks that meet a nearer surface, a hole, or no edge within max_px give no target; with the
+    points' model chromaticity (M, 3), so do walks that meet a colour farther than colour_tolerance
+    from it (a hand holding the object, at its depth: the object does not go on there).
     """
     w, h = obs.size
     z = np.maximum(points_C[:, 2], 1e-6)
@@ -145,6 +150,9 @@ def edge_targets(
     before = np.where(previous >= 0, np.take_along_axis(depth, np.maximum(previous, 0), axis=1), z[:, None])
     jump = valid & (depth > before + behind_m)
     on_object = valid & ~jump & (np.abs(depth - z[:, None]) < behind_m)
+    if chroma is not None and obs.rgb is not None:
+        seen = chromaticity(obs.rgb[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)] / 255.0)  # (M, S, 3)
+        on_object &= np.abs(seen - chroma[:, None]).sum(axis=-1) <= colour_tolerance
     blocked = ~inside | (valid & ~jump & ~on_object)
     first_jump = np.where(jump.any(axis=1), np.argmax(jump, axis=1), max_px)
     first_blocked = np.where(blocked.any(axis=1), np.argmax(blocked, axis=1), max_px)
@@ -254,13 +262,16 @@ def refine(
             mad = np.median(np.abs(residual[use] - np.median(residual[use])))
             scale = max(1.4826 * mad, config.min_scale_m)
             weights = np.where(use, tukey(residual, scale), 0.0)
+            edge_chroma, edge_tolerance = None, 0.0
             if use_colour:
                 # A hand touching the object sits at its depth; its colour tells it apart.
                 observed = chromaticity(obs.rgb[pixels[:, 0], pixels[:, 1]] / 255.0)
                 difference = np.abs(observed - model_chroma).sum(axis=1)
                 # Relative to the typical difference, so a colour cast of the whole mesh does not matter.
-                excess = np.maximum(difference - np.median(difference[use]), 0.0)
+                typical = float(np.median(difference[use]))
+                excess = np.maximum(difference - typical, 0.0)
                 weights *= np.exp(-((excess / config.colour_scale) ** 2))
+                edge_chroma, edge_tolerance = model_chroma, typical + config.edge_colour * config.colour_scale
             rows_P, rows_N, rows_T, rows_W = points_C, normals_C, targets, weights
             if config.silhouette_weight > 0:
                 pulled, has = overhang_targets(obs, points_C, config.behind_m, config.silhouette_px)
@@ -271,6 +282,8 @@ def refine(
                     config.behind_m,
                     config.occlusion_m,
                     int(config.silhouette_px),
+                    edge_chroma,
+                    edge_tolerance,
                 )
                 edge_has &= view.edge & ~has & ~hidden
                 pulled[edge_has], has = edge_pulled[edge_has], has | edge_has
