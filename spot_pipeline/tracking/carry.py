@@ -134,7 +134,7 @@ class HandCarry:
         keep = _unexplained(obs.depth[window], occluder, self.config.explained_m)
         points = _to_world(obs.points_C[window][keep], X_WC)
         points = points[np.linalg.norm(points - self.grip_W, axis=1) < radius]
-        return points[:: -(-len(points) // self.config.max_points)] if len(points) else points
+        return points[:: max(-(-len(points) // self.config.max_points), 1)]
 
     def follow(self, obs: Observation, X_WC: np.ndarray) -> np.ndarray | None:
         """(3,) how far the grip moved in the world since the last frame; None once there is no hand to

@@ -140,7 +140,8 @@ def edge_targets(
     uu = np.rint(u[:, None] + outward[:, None, 0] * steps).astype(np.int64)  # (M, S)
     vv = np.rint(v[:, None] + outward[:, None, 1] * steps).astype(np.int64)
     inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-    depth = obs.depth[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)]
+    vc, uc = np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)
+    depth = obs.depth[vc, uc]
     valid = inside & (depth > 0)
     # The depth of the last valid pixel before each step (the model point's own depth at the start):
     # an edge is a jump from there, not a surface that recedes smoothly, like a table seen obliquely.
@@ -151,7 +152,7 @@ def edge_targets(
     jump = valid & (depth > before + behind_m)
     on_object = valid & ~jump & (np.abs(depth - z[:, None]) < behind_m)
     if chroma is not None and obs.rgb is not None:
-        seen = chromaticity(obs.rgb[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)] / 255.0)  # (M, S, 3)
+        seen = chromaticity(obs.rgb[vc, uc] / 255.0)  # (M, S, 3)
         on_object &= np.abs(seen - chroma[:, None]).sum(axis=-1) <= colour_tolerance
     blocked = ~inside | (valid & ~jump & ~on_object)
     first_jump = np.where(jump.any(axis=1), np.argmax(jump, axis=1), max_px)
@@ -302,7 +303,7 @@ def refine(
                 R @ obj.centre_O + t,
                 obj.radius,
                 config.damping,
-                R @ spin_axis_O if config.spin_damping > 0 else None,
+                None if spin_axis_O is None else R @ spin_axis_O,
                 config.spin_damping,
             )
             X = apply_step(X, delta, obj.centre_O)

@@ -98,7 +98,6 @@ class ObjectTracker:
         self.lost_frames = 0
         self.next_search = 0  # lost frames until the next wide search
         self.wait = self.config.search_every
-        self.axis = obj.spin_axis
         self.colours = colour_histogram(obj)
         self.pending_turn = 0
         self.last_seen = self.history[-1]
@@ -247,7 +246,7 @@ class ObjectTracker:
             status = TRACKED
             spin_due = config.spin_every and self.frames % config.spin_every == 0 and not self.obj.symmetric_z
             if spin_due and fit >= config.recover:
-                turned, turn = best_spin(obs, self.obj, X_CO, self.axis)
+                turned, turn = best_spin(obs, self.obj, X_CO, self.obj.spin_axis)
                 # A turn is taken only when two checks in a row agree on it (a passing hand can fool one).
                 steps = 24
                 gap = (turn - self.pending_turn + steps // 2) % steps - steps // 2
