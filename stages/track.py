@@ -92,7 +92,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
                 segment / "masks" / f"{obj.name}.png", "the mask has no valid depth to register from"
             )
         X_WO = first.X_WC @ found.X_CO
-        trackers[role] = _make_tracker(params, obj, X_WO, register_config)
+        trackers[role] = _make_tracker(params, obj, X_WO, register_config, role)
         report["objects"][role] = {
             "object": obj.name,
             "registration_s": round(time.perf_counter() - started, 3),
@@ -183,14 +183,19 @@ def _check_units(obj: TrackedObject, frame, mask: np.ndarray, where: Path) -> No
         )
 
 
-def _make_tracker(params: Params, obj: TrackedObject, X_WO: np.ndarray, register_config: RegisterConfig):
+def _make_tracker(
+    params: Params, obj: TrackedObject, X_WO: np.ndarray, register_config: RegisterConfig, role: str
+):
     if params.method == "icp":
         return IcpTracker(obj, X_WO)
     if params.method == "point-tracking":
         return PointTracker(obj, X_WO)
-    return ObjectTracker(
-        obj, X_WO, TrackConfig(lose=params.lose, recover=params.recover, register=register_config)
-    )
+    config = TrackConfig(lose=params.lose, recover=params.recover, register=register_config)
+    if role != "source":
+        # The hand carries the source. The target it is put on stays put when that hand hides it: a
+        # coaster under the mug being set down would otherwise leave with the hand.
+        config.carry = None
+    return ObjectTracker(obj, X_WO, config)
 
 
 def _take_back(rows: list[dict], role: str, count: int, X_WO: np.ndarray) -> None:

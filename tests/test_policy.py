@@ -82,6 +82,10 @@ def test_samples_at_keyframes_are_what_a_rollout_sees():
     np.testing.assert_allclose(samples.future[-1], np.repeat(demo.X_TS[-1:], 4, axis=0))  # stays at the end
     labels = end_labels(demo)
     assert labels[-1] == 1 and labels[: keys[-2]].sum() == 0
+    # Observing the start too, every sample begins with the episode's first pose.
+    with_start = make_samples([demo], [demo.task], horizon=4, n_obs=2, observe_start=True)
+    np.testing.assert_allclose(with_start.obs[i], demo.X_TS[[0, keys[1], keys[2]]])
+    np.testing.assert_allclose(with_start.future, samples.future)
 
 
 def test_a_symmetric_targets_samples_face_the_current_pose():
@@ -122,7 +126,8 @@ def test_end_state_fires_at_the_last_keyframe(mug_policy):
     for demo in held_out:
         keys = demo.keyframes
         p = [
-            policy.end_probability(demo.X_TS[[keys[max(i - 1, 0)], k]], demo.task) for i, k in enumerate(keys)
+            policy.end_probability(demo.X_TS[[0, keys[max(i - 1, 0)], k]], demo.task)
+            for i, k in enumerate(keys)
         ]
         fired = int(np.argmax(np.array(p) > 0.95)) if max(p) > 0.95 else None
         assert fired is not None and fired >= len(keys) - 2, p

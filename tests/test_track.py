@@ -330,3 +330,31 @@ def test_a_hand_at_the_objects_depth_does_not_stretch_its_outline():
     for _ in range(5):
         X = refine(obs, obj, X, TrackConfig().refine).X_CO
     assert np.linalg.norm(X[:3, 3] - X_CO[:3, 3]) < 0.002
+
+
+def test_a_flat_object_is_not_kept_where_the_image_has_other_colours():
+    """A coaster's depth is the table's: a pose slid along the table fits the depth as well as the true
+    one. Where the colours disagree the tracker must let go of it rather than report it tracked."""
+    disc = trimesh.creation.cylinder(radius=0.05, height=0.004, sections=48)
+    disc.apply_translation([0.0, 0.0, 0.002])
+    disc.visual.vertex_colors = [170, 60, 40, 255]
+    obj = TrackedObject("coaster", disc)
+    table = trimesh.creation.box((1.0, 1.0, 0.02))
+    table.apply_translation([0.0, 0.0, -0.01])
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    size = (160, 120)
+    # The camera 50 cm above the table, looking down at 45°; object frame z up.
+    X_CW = make_pose(cv2.Rodrigues(np.array([-3 * np.pi / 4, 0, 0]))[0], [0.0, 0.0, 0.5])
+    X_WC = np.linalg.inv(X_CW)
+    depth_table = TrackedObject("table", table).render_in_image(K, X_CW, size)
+    depth_disc = obj.render_in_image(K, X_CW, size)
+    on_disc = (depth_disc > 0) & ((depth_table == 0) | (depth_disc <= depth_table))
+    depth = np.where(on_disc, depth_disc, depth_table).astype(np.float32)
+    rgb = np.where(on_disc[..., None], [170, 60, 40], [110, 100, 90]).astype(np.uint8)
+    obs = Observation(depth, K, rgb)
+    tracker = ObjectTracker(obj, np.eye(4), TrackConfig(carry=None))
+    assert tracker.step(obs, X_WC).status == "tracked"  # where it is: the colours agree
+    tracker.history = [make_pose(t=[0.12, 0.0, 0.0])]  # as if slid along the table onto bare wood
+    step = tracker.step(obs, X_WC)
+    if step.status != "lost":  # found again by the search: then where it truly is
+        assert np.linalg.norm(step.X_WO[:3, 3]) < 0.005, step.X_WO[:3, 3]

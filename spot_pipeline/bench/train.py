@@ -82,7 +82,7 @@ def end_state_error(policy: Policy, demo: Demo) -> int | None:
     keyframe (None: it never fires)."""
     keys = demo.keyframes
     for i, k in enumerate(keys):
-        history = demo.X_TS[[keys[max(i - 1, 0)], k]]
+        history = demo.X_TS[[0, keys[max(i - 1, 0)], k]]  # the start, the keyframe before, this one
         if policy.end_probability(history, demo.task) > policy.config.end_threshold:
             return i - (len(keys) - 1)
     return None

@@ -166,7 +166,7 @@ class Normaliser:
 class Samples:
     """Training pairs: the observed poses and the next keyframes, with labels."""
 
-    obs: np.ndarray  # (N, n_obs, 4, 4): earlier keyframes, then the current pose
+    obs: np.ndarray  # (N, observed, 4, 4): the start (if observed), earlier keyframes, the current pose
     future: np.ndarray  # (N, H, 4, 4): the next H keyframes, the last repeated past the end
     end: np.ndarray  # (N,) float: end-state label of the current pose
     stage: np.ndarray  # (N,) int
@@ -195,9 +195,12 @@ def end_labels(demo: Demo, within_m: float = 0.005, within_deg: float = 5.0) -> 
     return end.astype(np.float32)
 
 
-def make_samples(demos: list[Demo], tasks: list[str], horizon: int, n_obs: int) -> Samples:
-    """One sample per frame: history = the n_obs − 1 keyframes before it and the frame itself; the
-    targets = the H keyframes after it. At a keyframe this is exactly what a rollout sees."""
+def make_samples(
+    demos: list[Demo], tasks: list[str], horizon: int, n_obs: int, observe_start: bool = False
+) -> Samples:
+    """One sample per frame: history = the episode's first frame (with observe_start), the n_obs − 1
+    keyframes before the frame and the frame itself; the targets = the H keyframes after it. At a
+    keyframe this is exactly what a rollout sees."""
     parts: dict[str, list] = {k: [] for k in ("obs", "future", "end", "stage", "task")}
     for demo in demos:
         keys = demo.keyframes
@@ -207,6 +210,8 @@ def make_samples(demos: list[Demo], tasks: list[str], horizon: int, n_obs: int) 
         history_frames = keys[np.clip(history, 0, None)]
         history_frames[history < 0] = 0  # before the first keyframe: the start pose again
         obs_frames = np.concatenate([history_frames, frames[:, None]], axis=1)  # (T, n_obs)
+        if observe_start:
+            obs_frames = np.concatenate([np.zeros_like(frames)[:, None], obs_frames], axis=1)
         after = np.searchsorted(keys, frames, side="right")
         future_frames = keys[np.clip(after[:, None] + np.arange(horizon)[None], 0, len(keys) - 1)]
         parts["obs"].append(demo.X_TS[obs_frames])

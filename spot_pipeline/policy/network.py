@@ -20,6 +20,9 @@ class NetworkConfig:
 
     horizon: int = 4  # future keyframes predicted
     n_obs: int = 2  # poses observed: the previous keyframe(s) and the current pose
+    # ... and the episode's first pose: a kettle is put back where it stood, which the last two poses
+    # no longer show, and a pose that is still the start is not the end.
+    observe_start: bool = False
     down_dims: tuple[int, ...] = (128, 256, 384)
     kernel: int = 5
     step_embed_dim: int = 128
@@ -28,6 +31,11 @@ class NetworkConfig:
     language_proj_dim: int = 64
     max_stages: int = 4
     classifier_hidden: int = 256
+
+    @property
+    def observed(self) -> int:
+        """Poses the networks see: the start (when observed), the earlier keyframes, the current pose."""
+        return self.n_obs + int(self.observe_start)
 
     def __post_init__(self) -> None:
         self.down_dims = tuple(self.down_dims)
@@ -50,7 +58,7 @@ class PolicyNetwork(nn.Module):
     def __init__(self, config: NetworkConfig) -> None:
         super().__init__()
         self.config = c = config
-        obs_in = c.n_obs * POSE_DIM
+        obs_in = c.observed * POSE_DIM
         self.obs_encoder = nn.Sequential(
             mlp([obs_in, c.obs_hidden, c.obs_hidden, c.obs_hidden]), nn.Linear(c.obs_hidden, c.obs_dim)
         )
@@ -63,7 +71,7 @@ class PolicyNetwork(nn.Module):
         )
 
     def condition(self, obs: torch.Tensor, language: torch.Tensor, stage: torch.Tensor) -> torch.Tensor:
-        """obs (B, n_obs, 9), language (B, 384), stage (B,) → (B, G)."""
+        """obs (B, observed, 9), language (B, 384), stage (B,) → (B, G)."""
         return torch.cat(
             [self.obs_encoder(obs.flatten(1)), self.language_proj(language), self.stage_one_hot(stage)],
             dim=-1,

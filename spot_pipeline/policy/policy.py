@@ -52,7 +52,8 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
         """From `dataclasses.asdict` output."""
-        return cls(**{**d, "network": NetworkConfig(**d["network"])})
+        # A checkpoint from before the start pose was observed did without it.
+        return cls(**{**d, "network": NetworkConfig(**{"observe_start": False, **d["network"]})})
 
 
 @dataclass
@@ -156,8 +157,9 @@ class Policy:
         return next((name for name, text in self.tasks.items() if text == task), "")
 
     def _history(self, history: np.ndarray, tasks: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, n, 4, 4) or (n, 4, 4) poses → the last n_obs (padded with the earliest), turned to face the
-        current pose for a symmetric target, encoded (B, n_obs, 9); and those turns (B, 4, 4)."""
+        """(B, n, 4, 4) or (n, 4, 4) poses since the episode's start → the first (when the network
+        observes the start) and the last n_obs (padded with the earliest), turned to face the current pose
+        for a symmetric target, encoded (B, observed, 9); and those turns (B, 4, 4)."""
         h = np.asarray(history, dtype=np.float64)
         if h.ndim == 3:
             h = h[None]
@@ -165,6 +167,8 @@ class Policy:
         if h.shape[1] < n_obs:
             h = np.concatenate([np.repeat(h[:, :1], n_obs - h.shape[1], axis=1), h], axis=1)
         poses = torch.from_numpy(h[:, -n_obs:])
+        if self.config.network.observe_start:
+            poses = torch.cat([torch.from_numpy(h[:, :1]), poses], dim=1)
         symmetric = torch.tensor(
             [self.symmetries.get(self._task_name(t), Symmetry()).target_z for t in tasks]
         ).expand(len(poses))
@@ -197,7 +201,7 @@ class Policy:
 
     def _predict(self, history_X_TS, task, stage, seed, B: int) -> tuple[np.ndarray, np.ndarray]:
         texts = [task] * B if isinstance(task, str) else list(task)
-        obs, turn = self._history(history_X_TS, texts)  # (B, n_obs, 9), (B, 4, 4)
+        obs, turn = self._history(history_X_TS, texts)  # (B, observed, 9), (B, 4, 4)
         lang = torch.from_numpy(np.stack([self.embedding(t) for t in texts]))  # (B, 384)
         stages = torch.as_tensor(np.broadcast_to(stage, (B,)).astype(np.int64))
         net = self.network

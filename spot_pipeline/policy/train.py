@@ -131,7 +131,8 @@ def train(
     tasks = {d.task: d.description for d in demos}
     names = list(tasks)
     embeddings = language.embed([tasks[n] for n in names])  # (n_tasks, 384)
-    samples = make_samples(demos, names, config.network.horizon, config.network.n_obs)
+    net = config.network
+    samples = make_samples(demos, names, net.horizon, net.n_obs, net.observe_start)
     target_z = torch.tensor([symmetries.get(n, Symmetry()).target_z for n in names])[samples.task]
     source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[samples.task]
     normaliser = fit_normaliser(samples, target_z)
@@ -164,7 +165,7 @@ def train(
 
 def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, config, generator, on_step):
     ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
-    obs_all = torch.from_numpy(samples.obs)  # (N, n_obs, 4, 4)
+    obs_all = torch.from_numpy(samples.obs)  # (N, observed, 4, 4)
     future_all = torch.from_numpy(samples.future)  # (N, H, 4, 4)
     end_all = torch.from_numpy(samples.end)
     stage_all = torch.from_numpy(samples.stage)

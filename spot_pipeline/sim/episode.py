@@ -240,7 +240,7 @@ class Episode:
                 if m > c.regrasp_m or deg > c.regrasp_deg:
                     X_SE = X_SE_seen
                 future, p_end = self.policy.predict(
-                    np.stack(history[-8:]), scene.assets.description, seed=c.seed + step
+                    np.stack(history[:1] + history[-8:]), scene.assets.description, seed=c.seed + step
                 )
                 result.predictions.append(future)
                 if p_end > self.policy.config.end_threshold:

@@ -35,6 +35,9 @@ class TrackConfig:
     recover: float = 0.7  # confidence needed to take it back
     min_visible: float = 0.2  # share of the object's pixels that must be unoccluded to judge it
     velocity: float = 0.8  # share of the last frame's movement of the object's centre carried forward
+    # ... once it moved farther than this: below, it is the estimate's jitter, and carried forward that
+    # walks a coaster off along the table, where nothing in its depth holds it back.
+    still_m: float = 0.002
     spin_velocity: float = 0.3  # the same for its rotation (kept low: momentum spins a hidden handle)
     search_every: int = 2  # while lost, a wider search after this many frames, the wait growing (to 20)
     search_every_max: int = 20
@@ -42,6 +45,12 @@ class TrackConfig:
     lost_speed_m: float = 0.02  # plus this per frame it has been lost (0.6 m/s at 30 fps),
     max_reach_m: float = 0.4  # and never farther than this
     min_colour: float = 0.5  # colour agreement a re-detection needs
+    # Depth alone cannot tell a coaster from the table top it lies on, and a refinement can slide it along
+    # the table: a tracked pose (or a search's find) must keep this share of the colour agreement seen
+    # when tracking began, judged when at least colour_visible of it is unhidden (an occluder's rim at
+    # its depth counts as seen).
+    colour_kept: float = 0.65
+    colour_visible: float = 0.5
     spin_every: int = 10  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
     carry: CarryConfig | None = field(default_factory=CarryConfig)  # None: a hidden object is just held
     register: RegisterConfig = field(default_factory=RegisterConfig)
@@ -112,6 +121,7 @@ class ObjectTracker:
         self.retract: tuple[int, np.ndarray] | None = None  # (last frames to take back, X_WO for them)
         self.last_frame: tuple[Observation, np.ndarray] | None = None  # (observation, X_WC)
         self.reported_visible = 1.0  # the unhidden share at the last reported pose
+        self.colour_reference: float | None = None  # colour agreement when tracking began
         self.framed = 1.0  # the share of the object's image box inside the picture, at the last pose
 
     def _predict(self) -> np.ndarray:
@@ -120,6 +130,8 @@ class ObjectTracker:
         previous, last = self.history[-2], self.history[-1]
         centre = self.obj.centre_O
         moved = (last[:3, :3] @ centre + last[:3, 3]) - (previous[:3, :3] @ centre + previous[:3, 3])
+        if np.linalg.norm(moved) < self.config.still_m:
+            moved = np.zeros(3)
         turn = interpolate(np.eye(4), last @ invert(previous), self.config.spin_velocity)[:3, :3]
         X = last.copy()  # rotate about the centre by part of the last turn, move the centre on
         X[:3, :3] = turn @ last[:3, :3]
@@ -158,15 +170,29 @@ class ObjectTracker:
             moved[:3, 3] += np.median(points, axis=0) - (X_CO[:3, :3] @ self.obj.centre_O + X_CO[:3, 3])
         return moved
 
-    def _colours_agree(self, obs: Observation, X_CO: np.ndarray) -> bool:
-        """Whether the posed mesh's colours match the image (depth alone is fooled by a table top)."""
+    def _colour_agreement(self, obs: Observation, X_CO: np.ndarray) -> float | None:
+        """How well the posed mesh's colours match the image (0 out of view; None without colours)."""
         box = self.obj.box(obs.K, X_CO)
-        if box is None or obs.rgb is None or not self.obj.renderer.has_colour:
-            return box is not None
-        return (
-            float(score_poses(obs, self.obj, X_CO[None], square_box(box), 40).colour[0])
-            >= self.config.min_colour
-        )
+        if box is None:
+            return 0.0
+        if obs.rgb is None or not self.obj.renderer.has_colour:
+            return None
+        return float(score_poses(obs, self.obj, X_CO[None], square_box(box), 40).colour[0])
+
+    def _colours_agree(self, obs: Observation, X_CO: np.ndarray) -> bool:
+        """Whether a re-detection's colours match the image (depth alone is fooled by a table top)."""
+        agreement = self._colour_agreement(obs, X_CO)
+        return agreement is None or agreement >= self.config.min_colour
+
+    def _colours_hold(self, obs: Observation, X_CO: np.ndarray) -> bool:
+        """Whether the colours at a tracked pose match the image about as well as they did when tracking
+        began: how well they can is the mesh's, the light's and the resolution's, not a constant."""
+        agreement = self._colour_agreement(obs, X_CO)
+        if agreement is None:
+            return True
+        if self.colour_reference is None:
+            self.colour_reference = agreement
+        return agreement >= self.config.colour_kept * self.colour_reference
 
     def _search(
         self, obs: Observation, X_CO: np.ndarray, redetect: Callable | None, X_CW: np.ndarray
@@ -178,7 +204,7 @@ class ObjectTracker:
         for offset in self.perturbations:
             candidate = refine(obs, self.obj, X_CO @ offset, cheap).X_CO
             fit, judged, _ = self._judge(obs, candidate, strict=True)
-            if judged and fit > best_fit:
+            if judged and fit > best_fit and self._colours_hold(obs, candidate):
                 best, best_fit = candidate, fit
         if best_fit < self.config.recover:
             masks = list(colour_candidates(obs, self.obj, self.colours)) if self.colours is not None else []
@@ -240,9 +266,16 @@ class ObjectTracker:
         reported_visible = self.visible
         centre = self.obj.centre_O
         jump = np.linalg.norm((X_CO[:3, :3] - X_CO_pred[:3, :3]) @ centre + X_CO[:3, 3] - X_CO_pred[:3, 3])
-        # A refinement that lands farther from the prediction than a hand moves an object in a frame
-        # has slid onto something else (the phone whipping away): that is a loss, not a motion.
-        if self.status == TRACKED and judged and fit >= config.lose and jump <= config.max_jump_m:
+        # A refinement that lands farther from the prediction than a hand moves an object in a frame, or
+        # where the image has other colours, has slid onto something else (the phone whipping away, a
+        # coaster along the table): that is a loss, not a motion.
+        if (
+            self.status == TRACKED
+            and judged
+            and fit >= config.lose
+            and jump <= config.max_jump_m
+            and (self.visible < config.colour_visible or self._colours_hold(obs, X_CO))
+        ):
             status = TRACKED
             spin_due = config.spin_every and self.frames % config.spin_every == 0 and not self.obj.symmetric_z
             if spin_due and fit >= config.recover:
@@ -258,7 +291,7 @@ class ObjectTracker:
                     if judged_turned and fit_turned >= fit - 0.02:  # the turn must not fit the depth worse
                         X_CO, fit, judged, rendered = X_turned, fit_turned, judged_turned, rendered_turned
                         reported_visible = self.visible
-        elif self.status == LOST and judged and fit >= config.recover:
+        elif self.status == LOST and judged and fit >= config.recover and self._colours_hold(obs, X_CO):
             status = REINIT
         else:
             if self.status == TRACKED:
