@@ -183,6 +183,9 @@ def _check_units(obj: TrackedObject, frame, mask: np.ndarray, where: Path) -> No
         )
 
 
+FLAT = 0.15  # an object this much thinner than it is wide lies flat: its depth is what it lies on
+
+
 def _make_tracker(
     params: Params, obj: TrackedObject, X_WO: np.ndarray, register_config: RegisterConfig, role: str
 ):
@@ -192,9 +195,12 @@ def _make_tracker(
         return PointTracker(obj, X_WO)
     config = TrackConfig(lose=params.lose, recover=params.recover, register=register_config)
     if role != "source":
-        # The hand carries the source. The target it is put on stays put when that hand hides it: a
-        # coaster under the mug being set down would otherwise leave with the hand.
-        config.carry = None
+        # The hand carries the source. The target it is put on stays put when that hand hides it (a
+        # coaster under the mug being set down would otherwise leave with the hand); and where it is
+        # flat, its depth is the table's, so its colours must keep agreeing too (a coaster once slid
+        # 25 cm along the table at a depth confidence of 0.97).
+        extents = obj.mesh.bounding_box_oriented.extents
+        config.carry, config.hold_colours = None, bool(extents.min() < FLAT * extents.max())
     return ObjectTracker(obj, X_WO, config)
 
 

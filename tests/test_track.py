@@ -352,7 +352,7 @@ def test_a_flat_object_is_not_kept_where_the_image_has_other_colours():
     depth = np.where(on_disc, depth_disc, depth_table).astype(np.float32)
     rgb = np.where(on_disc[..., None], [170, 60, 40], [110, 100, 90]).astype(np.uint8)
     obs = Observation(depth, K, rgb)
-    tracker = ObjectTracker(obj, np.eye(4), TrackConfig(carry=None))
+    tracker = ObjectTracker(obj, np.eye(4), TrackConfig(carry=None, hold_colours=True))
     assert tracker.step(obs, X_WC).status == "tracked"  # where it is: the colours agree
     tracker.history = [make_pose(t=[0.12, 0.0, 0.0])]  # as if slid along the table onto bare wood
     step = tracker.step(obs, X_WC)

@@ -46,10 +46,11 @@ class TrackConfig:
     max_reach_m: float = 0.4  # and never farther than this
     min_colour: float = 0.5  # colour agreement a re-detection needs
     # Depth alone cannot tell a coaster from the table top it lies on, and a refinement can slide it along
-    # the table: a tracked pose (or a search's find) must keep this share of the colour agreement seen
-    # when tracking began, judged when at least colour_visible of it is unhidden (an occluder's rim at
-    # its depth counts as seen).
-    colour_kept: float = 0.65
+    # the table. With hold_colours, a tracked pose (or a search's find) must reach min_colour too, judged
+    # when at least colour_visible of it is unhidden (an occluder's rim at its depth counts as seen).
+    # For a flat object at rest: a carried one's colours change with motion blur, shading and the
+    # fingers on it, and a searched-for pose costs a search.
+    hold_colours: bool = False
     colour_visible: float = 0.5
     spin_every: int = 10  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
     carry: CarryConfig | None = field(default_factory=CarryConfig)  # None: a hidden object is just held
@@ -121,7 +122,6 @@ class ObjectTracker:
         self.retract: tuple[int, np.ndarray] | None = None  # (last frames to take back, X_WO for them)
         self.last_frame: tuple[Observation, np.ndarray] | None = None  # (observation, X_WC)
         self.reported_visible = 1.0  # the unhidden share at the last reported pose
-        self.colour_reference: float | None = None  # colour agreement when tracking began
         self.framed = 1.0  # the share of the object's image box inside the picture, at the last pose
 
     def _predict(self) -> np.ndarray:
@@ -180,19 +180,13 @@ class ObjectTracker:
         return float(score_poses(obs, self.obj, X_CO[None], square_box(box), 40).colour[0])
 
     def _colours_agree(self, obs: Observation, X_CO: np.ndarray) -> bool:
-        """Whether a re-detection's colours match the image (depth alone is fooled by a table top)."""
+        """Whether the posed mesh's colours match the image (depth alone is fooled by a table top)."""
         agreement = self._colour_agreement(obs, X_CO)
         return agreement is None or agreement >= self.config.min_colour
 
     def _colours_hold(self, obs: Observation, X_CO: np.ndarray) -> bool:
-        """Whether the colours at a tracked pose match the image about as well as they did when tracking
-        began: how well they can is the mesh's, the light's and the resolution's, not a constant."""
-        agreement = self._colour_agreement(obs, X_CO)
-        if agreement is None:
-            return True
-        if self.colour_reference is None:
-            self.colour_reference = agreement
-        return agreement >= self.config.colour_kept * self.colour_reference
+        """Whether a tracked pose's colours agree with the image, when the config asks for it."""
+        return not self.config.hold_colours or self._colours_agree(obs, X_CO)
 
     def _search(
         self, obs: Observation, X_CO: np.ndarray, redetect: Callable | None, X_CW: np.ndarray
