@@ -170,19 +170,15 @@ class ObjectTracker:
             moved[:3, 3] += np.median(points, axis=0) - (X_CO[:3, :3] @ self.obj.centre_O + X_CO[:3, 3])
         return moved
 
-    def _colour_agreement(self, obs: Observation, X_CO: np.ndarray) -> float | None:
-        """How well the posed mesh's colours match the image (0 out of view; None without colours)."""
-        box = self.obj.box(obs.K, X_CO)
-        if box is None:
-            return 0.0
-        if obs.rgb is None or not self.obj.renderer.has_colour:
-            return None
-        return float(score_poses(obs, self.obj, X_CO[None], square_box(box), 40).colour[0])
-
     def _colours_agree(self, obs: Observation, X_CO: np.ndarray) -> bool:
         """Whether the posed mesh's colours match the image (depth alone is fooled by a table top)."""
-        agreement = self._colour_agreement(obs, X_CO)
-        return agreement is None or agreement >= self.config.min_colour
+        box = self.obj.box(obs.K, X_CO)
+        if box is None or obs.rgb is None or not self.obj.renderer.has_colour:
+            return box is not None
+        return (
+            float(score_poses(obs, self.obj, X_CO[None], square_box(box), 40).colour[0])
+            >= self.config.min_colour
+        )
 
     def _colours_hold(self, obs: Observation, X_CO: np.ndarray) -> bool:
         """Whether a tracked pose's colours agree with the image, when the config asks for it."""
