@@ -13,6 +13,7 @@ from spot_pipeline.errors import InputError
 from spot_pipeline.policy.conv import Conv1d, ConvTranspose1d, SameConv1d
 from spot_pipeline.policy.data import Normaliser, Symmetry, end_labels, make_samples
 from spot_pipeline.policy.diffusion import DDIM
+from spot_pipeline.policy.network import NetworkConfig
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.policy.train import TrainConfig, augment, train
 from spot_pipeline.policy.unet import ConditionalUnet1D
@@ -88,23 +89,29 @@ def test_samples_at_keyframes_are_what_a_rollout_sees():
     np.testing.assert_allclose(with_start.future, samples.future)
 
 
-def test_a_symmetric_targets_samples_face_the_current_pose():
+@pytest.mark.parametrize("face_start", [True, False])
+def test_a_symmetric_targets_samples_face_the_start_or_the_current_pose(face_start):
     demo = synthetic_demos("mug-on-coaster", 1, seed=3)[0]
     samples = make_samples([demo], [demo.task], 4, 2)
-    obs, future = (torch.from_numpy(a[:16]) for a in (samples.obs, samples.future))
-    config = TrainConfig(noise_deg=0.0, noise_m=0.0)
+    picked = np.linspace(0, len(samples) - 1, 16).astype(int)  # from the start to the set-down
+    obs, future, start = (torch.from_numpy(a[picked]) for a in (samples.obs, samples.future, samples.start))
+    config = TrainConfig(noise_deg=0.0, noise_m=0.0, network=NetworkConfig(face_start=face_start))
     turned_obs, turned_future = augment(
         obs,
         future,
+        start,
         torch.ones(16, dtype=torch.bool),
         torch.zeros(16, dtype=torch.bool),
         config,
         torch.Generator().manual_seed(0),
     )
-    # A symmetric target's sample is turned so that the current pose lies on its +x axis; every pose of
+    # A symmetric target's sample is turned so that the faced pose lies on its +x axis; every pose of
     # the sample turns alike, so heights and the motion relative to the current pose stay as they were.
-    current = turned_obs[:, -1, :3, 3]
-    assert (current[:, 0] > 0).all() and current[:, 1].abs().max() < 1e-9
+    turn = turned_obs[:, -1] @ torch.linalg.inv(obs[:, -1])  # (16, 4, 4)
+    faced = (turn @ start)[:, :3, 3] if face_start else turned_obs[:, -1, :3, 3]
+    assert (faced[:, 0] > 0).all() and faced[:, 1].abs().max() < 1e-9
+    if face_start:  # one turn for the whole episode
+        torch.testing.assert_close(turn, turn[:1].expand_as(turn))
     torch.testing.assert_close(turned_future[..., 2, 3], future[..., 2, 3])
     relative = torch.linalg.inv(obs[:, -1:]) @ future
     torch.testing.assert_close(torch.linalg.inv(turned_obs[:, -1:]) @ turned_future, relative)

@@ -53,13 +53,14 @@ def rotation_z(angle: torch.Tensor) -> torch.Tensor:
     return X
 
 
-def facing_turn(X_current: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
-    """(B, 4, 4) turns about the target's z axis that bring the current source position to the target's
-    +x half-plane, for the samples whose target is symmetric about z (identity for the others).
+def facing_turn(X_faced: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
+    """(B, 4, 4) turns about the target's z axis that bring a source position (the episode's start or the
+    current pose) to the target's +x half-plane, for the samples whose target is symmetric about z
+    (identity for the others).
 
     Every turn of such a target is the same scene, so a sample is expressed in the one turn that faces
     the source: the network then never has to learn the symmetry from augmented copies."""
-    azimuth = torch.atan2(X_current[:, 1, 3], X_current[:, 0, 3])
+    azimuth = torch.atan2(X_faced[:, 1, 3], X_faced[:, 0, 3])
     azimuth = torch.where(symmetric, azimuth, torch.zeros_like(azimuth))
     return rotation_z(-azimuth)
 
@@ -167,6 +168,7 @@ class Samples:
     """Training pairs: the observed poses and the next keyframes, with labels."""
 
     obs: np.ndarray  # (N, observed, 4, 4): the start (if observed), earlier keyframes, the current pose
+    start: np.ndarray  # (N, 4, 4): the episode's first pose
     future: np.ndarray  # (N, H, 4, 4): the next H keyframes, the last repeated past the end
     end: np.ndarray  # (N,) float: end-state label of the current pose
     stage: np.ndarray  # (N,) int
@@ -201,7 +203,7 @@ def make_samples(
     """One sample per frame: history = the episode's first frame (with observe_start), the n_obs − 1
     keyframes before the frame and the frame itself; the targets = the H keyframes after it. At a
     keyframe this is exactly what a rollout sees."""
-    parts: dict[str, list] = {k: [] for k in ("obs", "future", "end", "stage", "task")}
+    parts: dict[str, list] = {k: [] for k in ("obs", "start", "future", "end", "stage", "task")}
     for demo in demos:
         keys = demo.keyframes
         frames = np.arange(len(demo.X_TS))
@@ -215,6 +217,7 @@ def make_samples(
         after = np.searchsorted(keys, frames, side="right")
         future_frames = keys[np.clip(after[:, None] + np.arange(horizon)[None], 0, len(keys) - 1)]
         parts["obs"].append(demo.X_TS[obs_frames])
+        parts["start"].append(np.repeat(demo.X_TS[:1], len(frames), axis=0))
         parts["future"].append(demo.X_TS[future_frames])
         parts["end"].append(end_labels(demo))
         parts["stage"].append(np.clip(demo.stage, 0, None))

@@ -23,6 +23,11 @@ class NetworkConfig:
     # ... and the episode's first pose: a kettle is put back where it stood, which the last two poses
     # no longer show, and a pose that is still the start is not the end.
     observe_start: bool = False
+    # A symmetric target's samples are turned so that the episode's start lies on +x, a direction that
+    # stays put along the episode. Facing the current pose instead is undefined as it nears the axis,
+    # where a mug is set down: there the turn swings with the noise and the last approach is learnt
+    # from inconsistent examples.
+    face_start: bool = True
     down_dims: tuple[int, ...] = (128, 256, 384)
     kernel: int = 5
     step_embed_dim: int = 128

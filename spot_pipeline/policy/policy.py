@@ -53,7 +53,9 @@ class PolicyConfig:
     def from_dict(cls, d: dict) -> PolicyConfig:
         """From `dataclasses.asdict` output."""
         # A checkpoint from before the start pose was observed did without it.
-        return cls(**{**d, "network": NetworkConfig(**{"observe_start": False, **d["network"]})})
+        return cls(
+            **{**d, "network": NetworkConfig(**{"observe_start": False, "face_start": False, **d["network"]})}
+        )
 
 
 @dataclass
@@ -158,8 +160,8 @@ class Policy:
 
     def _history(self, history: np.ndarray, tasks: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, n, 4, 4) or (n, 4, 4) poses since the episode's start → the first (when the network
-        observes the start) and the last n_obs (padded with the earliest), turned to face the current pose
-        for a symmetric target, encoded (B, observed, 9); and those turns (B, 4, 4)."""
+        observes the start) and the last n_obs (padded with the earliest), turned to face the start or the
+        current pose for a symmetric target, encoded (B, observed, 9); and those turns (B, 4, 4)."""
         h = np.asarray(history, dtype=np.float64)
         if h.ndim == 3:
             h = h[None]
@@ -172,7 +174,8 @@ class Policy:
         symmetric = torch.tensor(
             [self.symmetries.get(self._task_name(t), Symmetry()).target_z for t in tasks]
         ).expand(len(poses))
-        turn = facing_turn(poses[:, -1], symmetric)  # (B, 4, 4)
+        faced = torch.from_numpy(h[:, 0]) if self.config.network.face_start else poses[:, -1]
+        turn = facing_turn(faced, symmetric)  # (B, 4, 4)
         return self.normaliser.encode(turn[:, None] @ poses).float(), turn
 
     def _films_of_steps(self) -> list[torch.Tensor]:

@@ -82,14 +82,15 @@ def _small_turns(n: int, max_rad: float, generator: torch.Generator) -> torch.Te
 def augment(
     obs: torch.Tensor,
     future: torch.Tensor,
+    start: torch.Tensor,
     target_z: torch.Tensor,
     source_z: torch.Tensor,
     config: TrainConfig,
     generator: torch.Generator,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """obs (B, n, 4, 4), future (B, H, 4, 4): a random turn of a symmetric source about its own axis
-    applied to the whole sample, noise on the observed poses only, then a symmetric target's sample
-    turned to face the (noisy) current pose, as at inference."""
+    """obs (B, n, 4, 4), future (B, H, 4, 4), start (B, 4, 4): a random turn of a symmetric source about
+    its own axis applied to the whole sample, noise on the observed poses only, then a symmetric
+    target's sample turned to face the episode's start (or the noisy current pose), as at inference."""
     B = len(obs)
     turn_s = rotation_z(torch.rand(B, generator=generator, dtype=torch.float64) * 2 * math.pi)
     eye = torch.eye(4, dtype=torch.float64).expand(B, 4, 4)
@@ -104,15 +105,17 @@ def augment(
     )
     radius = torch.rand(B, obs.shape[1], 1, generator=generator, dtype=torch.float64) * config.noise_m
     noisy[..., :3, 3] = obs[..., :3, 3] + shift * radius
-    left = facing_turn(noisy[:, -1], target_z)[:, None]  # (B, 1, 4, 4)
+    faced = start if config.network.face_start else noisy[:, -1]
+    left = facing_turn(faced, target_z)[:, None]  # (B, 1, 4, 4)
     return left @ noisy, left @ future
 
 
-def fit_normaliser(samples: Samples, target_z: torch.Tensor) -> Normaliser:
+def fit_normaliser(samples: Samples, target_z: torch.Tensor, face_start: bool) -> Normaliser:
     """The translation range of the samples' poses as the network sees them (symmetric targets' samples
-    turned to face the current pose)."""
+    turned to face the episode's start or the current pose)."""
     obs, future = torch.from_numpy(samples.obs), torch.from_numpy(samples.future)
-    left = facing_turn(obs[:, -1], target_z)[:, None]
+    faced = torch.from_numpy(samples.start) if face_start else obs[:, -1]
+    left = facing_turn(faced, target_z)[:, None]
     positions = torch.cat(
         [(left @ obs)[..., :3, 3].reshape(-1, 3), (left @ future)[..., :3, 3].reshape(-1, 3)]
     )
@@ -135,7 +138,7 @@ def train(
     samples = make_samples(demos, names, net.horizon, net.n_obs, net.observe_start)
     target_z = torch.tensor([symmetries.get(n, Symmetry()).target_z for n in names])[samples.task]
     source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[samples.task]
-    normaliser = fit_normaliser(samples, target_z)
+    normaliser = fit_normaliser(samples, target_z, net.face_start)
 
     deterministic = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
@@ -167,6 +170,7 @@ def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, 
     ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
     obs_all = torch.from_numpy(samples.obs)  # (N, observed, 4, 4)
     future_all = torch.from_numpy(samples.future)  # (N, H, 4, 4)
+    start_all = torch.from_numpy(samples.start)  # (N, 4, 4)
     end_all = torch.from_numpy(samples.end)
     stage_all = torch.from_numpy(samples.stage)
     task_all = torch.from_numpy(samples.task)
@@ -203,7 +207,9 @@ def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, 
             order, cursor = torch.randperm(len(samples), generator=generator), 0
         idx = order[cursor : cursor + config.batch_size]
         cursor += config.batch_size
-        obs, future = augment(obs_all[idx], future_all[idx], target_z[idx], source_z[idx], config, generator)
+        obs, future = augment(
+            obs_all[idx], future_all[idx], start_all[idx], target_z[idx], source_z[idx], config, generator
+        )
         obs_v, future_v = (
             normaliser.encode(obs).float(),
             normaliser.encode(future).float(),
