@@ -96,7 +96,7 @@ def test_a_symmetric_targets_samples_face_the_start_or_the_current_pose(face_sta
     picked = np.linspace(0, len(samples) - 1, 16).astype(int)  # from the start to the set-down
     obs, future, start = (torch.from_numpy(a[picked]) for a in (samples.obs, samples.future, samples.start))
     config = TrainConfig(noise_deg=0.0, noise_m=0.0, network=NetworkConfig(face_start=face_start))
-    turned_obs, turned_future = augment(
+    turned_obs, turned_future, facing_now = augment(
         obs,
         future,
         start,
@@ -115,6 +115,9 @@ def test_a_symmetric_targets_samples_face_the_start_or_the_current_pose(face_sta
     torch.testing.assert_close(turned_future[..., 2, 3], future[..., 2, 3])
     relative = torch.linalg.inv(obs[:, -1:]) @ future
     torch.testing.assert_close(torch.linalg.inv(turned_obs[:, -1:]) @ turned_future, relative)
+    # The end-state classifier's copy always faces the current pose.
+    now = facing_now[:, -1, :3, 3]
+    assert (now[:, 0] > 0).all() and now[:, 1].abs().max() < 1e-9
 
 
 def test_policy_reaches_held_out_final_poses(mug_policy):

@@ -158,10 +158,13 @@ class Policy:
             return task
         return next((name for name, text in self.tasks.items() if text == task), "")
 
-    def _history(self, history: np.ndarray, tasks: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def _history(
+        self, history: np.ndarray, tasks: list[str]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(B, n, 4, 4) or (n, 4, 4) poses since the episode's start → the first (when the network
         observes the start) and the last n_obs (padded with the earliest), turned to face the start or the
-        current pose for a symmetric target, encoded (B, observed, 9); and those turns (B, 4, 4)."""
+        current pose for a symmetric target, encoded (B, observed, 9); the same facing the current pose,
+        for the end-state classifier (B, observed, 9); and the first turns (B, 4, 4)."""
         h = np.asarray(history, dtype=np.float64)
         if h.ndim == 3:
             h = h[None]
@@ -176,7 +179,9 @@ class Policy:
         ).expand(len(poses))
         faced = torch.from_numpy(h[:, 0]) if self.config.network.face_start else poses[:, -1]
         turn = facing_turn(faced, symmetric)  # (B, 4, 4)
-        return self.normaliser.encode(turn[:, None] @ poses).float(), turn
+        turn_now = facing_turn(poses[:, -1], symmetric)
+        encoded = [self.normaliser.encode(X[:, None] @ poses).float() for X in (turn, turn_now)]
+        return encoded[0], encoded[1], turn
 
     def _films_of_steps(self) -> list[torch.Tensor]:
         version = sum(p._version for p in self.network.unet.parameters())
@@ -204,7 +209,7 @@ class Policy:
 
     def _predict(self, history_X_TS, task, stage, seed, B: int) -> tuple[np.ndarray, np.ndarray]:
         texts = [task] * B if isinstance(task, str) else list(task)
-        obs, turn = self._history(history_X_TS, texts)  # (B, observed, 9), (B, 4, 4)
+        obs, obs_now, turn = self._history(history_X_TS, texts)  # (B, observed, 9) ×2, (B, 4, 4)
         lang = torch.from_numpy(np.stack([self.embedding(t) for t in texts]))  # (B, 384)
         stages = torch.as_tensor(np.broadcast_to(stage, (B,)).astype(np.int64))
         net = self.network
@@ -222,15 +227,15 @@ class Policy:
         noise = torch.randn((B, self.config.network.horizon, 9), generator=generator)
         future = torch.linalg.inv(turn)[:, None] @ self.normaliser.decode(self.ddim.sample(denoise, noise))
         future = future.numpy()  # (B, H, 4, 4)
-        end = torch.sigmoid(net.end_logit(obs, lang, stages)).double().numpy()  # (B,)
+        end = torch.sigmoid(net.end_logit(obs_now, lang, stages)).double().numpy()  # (B,)
         return future, end
 
     def end_probability(self, history_X_TS: np.ndarray, task: str, stage: int = 0) -> float:
         """The end-state probability alone (no sampling)."""
         with torch.inference_mode():
-            obs, _ = self._history(history_X_TS, [task])
+            _, obs_now, _ = self._history(history_X_TS, [task])
             lang = torch.from_numpy(self.embedding(task)[None])
-            logit = self.network.end_logit(obs, lang, torch.tensor([stage]))
+            logit = self.network.end_logit(obs_now, lang, torch.tensor([stage]))
         return float(torch.sigmoid(logit)[0])
 
     def rollout(

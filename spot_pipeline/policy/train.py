@@ -87,10 +87,11 @@ def augment(
     source_z: torch.Tensor,
     config: TrainConfig,
     generator: torch.Generator,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """obs (B, n, 4, 4), future (B, H, 4, 4), start (B, 4, 4): a random turn of a symmetric source about
     its own axis applied to the whole sample, noise on the observed poses only, then a symmetric
-    target's sample turned to face the episode's start (or the noisy current pose), as at inference."""
+    target's sample turned to face the episode's start (or the noisy current pose), as at inference.
+    Also the noisy obs turned to face the current pose: what the end-state classifier sees."""
     B = len(obs)
     turn_s = rotation_z(torch.rand(B, generator=generator, dtype=torch.float64) * 2 * math.pi)
     eye = torch.eye(4, dtype=torch.float64).expand(B, 4, 4)
@@ -107,7 +108,8 @@ def augment(
     noisy[..., :3, 3] = obs[..., :3, 3] + shift * radius
     faced = start if config.network.face_start else noisy[:, -1]
     left = facing_turn(faced, target_z)[:, None]  # (B, 1, 4, 4)
-    return left @ noisy, left @ future
+    left_now = facing_turn(noisy[:, -1], target_z)[:, None]
+    return left @ noisy, left @ future, left_now @ noisy
 
 
 def fit_normaliser(samples: Samples, target_z: torch.Tensor, face_start: bool) -> Normaliser:
@@ -116,8 +118,9 @@ def fit_normaliser(samples: Samples, target_z: torch.Tensor, face_start: bool) -
     obs, future = torch.from_numpy(samples.obs), torch.from_numpy(samples.future)
     faced = torch.from_numpy(samples.start) if face_start else obs[:, -1]
     left = facing_turn(faced, target_z)[:, None]
+    left_now = facing_turn(obs[:, -1], target_z)[:, None]
     positions = torch.cat(
-        [(left @ obs)[..., :3, 3].reshape(-1, 3), (left @ future)[..., :3, 3].reshape(-1, 3)]
+        [(X @ Y)[..., :3, 3].reshape(-1, 3) for X, Y in ((left, obs), (left, future), (left_now, obs))]
     )
     return Normaliser.fit(positions.numpy())
 
@@ -207,20 +210,18 @@ def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, 
             order, cursor = torch.randperm(len(samples), generator=generator), 0
         idx = order[cursor : cursor + config.batch_size]
         cursor += config.batch_size
-        obs, future = augment(
+        obs, future, obs_now = augment(
             obs_all[idx], future_all[idx], start_all[idx], target_z[idx], source_z[idx], config, generator
         )
-        obs_v, future_v = (
-            normaliser.encode(obs).float(),
-            normaliser.encode(future).float(),
-        )  # (B, n, 9), (B, H, 9)
+        obs_v, future_v, obs_now_v = (normaliser.encode(X).float() for X in (obs, future, obs_now))
+        # (B, n, 9), (B, H, 9), (B, n, 9)
         lang, stage = lang_all[idx], stage_all[idx]
         noise = torch.randn(future_v.shape, generator=generator)
         t = torch.randint(0, config.train_steps, (len(idx),), generator=generator)
         cond = network.condition(obs_v, lang, stage)
         predicted = network.denoise(ddim.add_noise(future_v, noise, t), t, cond)
         diffusion_loss = nn.functional.mse_loss(predicted, ddim.target(future_v, noise))
-        end_loss = bce(network.end_logit(obs_v, lang, stage), end_all[idx])
+        end_loss = bce(network.end_logit(obs_now_v, lang, stage), end_all[idx])
         loss = diffusion_loss + end_loss
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
