@@ -19,7 +19,7 @@ MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 # Sections that switch on a stage at the end of the DAG, with that stage's parameters as values.
 SECTIONS = ("train", "evaluate")
 _TOP_KEYS = {"task", "description", "objects", "demos", "params", *SECTIONS}
-_OBJECT_KEYS = {"name", "mesh", "scan", "units", "prompt", "symmetry"}
+_OBJECT_KEYS = {"name", "mesh", "scan", "units", "prompt", "symmetry", "task_symmetry"}
 SYMMETRIES = ("z",)  # the object looks the same turned about its own z axis
 # Folders that never hold captures: the pipeline's own output and cache, and hidden ones.
 _SKIP_DIRS = {OUTPUT_DIR, ".spot-cache", "gt", "meshes", "__pycache__"}
@@ -46,6 +46,9 @@ class ObjectSpec:
     units: str = "m"
     prompt: dict[str, list[float]] | None = None
     symmetry: str | None = None  # "z": a solid of revolution about the object frame's z axis
+    # "z": the task is the same for any turn of the object about its z axis, though the object need not
+    # look the same (the mug a kettle pours into: its handle does not matter). Only the policy uses it.
+    task_symmetry: str | None = None
 
 
 @dataclass(frozen=True)
@@ -206,12 +209,15 @@ def _parse_object(role, spec, folder: Path, on_disk: dict[str, Path], fail) -> O
     prompt = spec.get("prompt")
     if prompt is not None:
         prompt = _parse_prompt(prompt, f"{key}.prompt", fail)
-    symmetry = spec.get("symmetry")
-    if symmetry in ("none", False):
-        symmetry = None
-    if symmetry is not None and symmetry not in SYMMETRIES:
-        raise fail(f"{key}.symmetry", f"must be one of {', '.join(SYMMETRIES)} or none")
-    return ObjectSpec(role, name, mesh, scan, units, prompt, symmetry)
+    symmetries = {}
+    for kind in ("symmetry", "task_symmetry"):
+        value = spec.get(kind)
+        if value in ("none", False):
+            value = None
+        if value is not None and value not in SYMMETRIES:
+            raise fail(f"{key}.{kind}", f"must be one of {', '.join(SYMMETRIES)} or none")
+        symmetries[kind] = value
+    return ObjectSpec(role, name, mesh, scan, units, prompt, **symmetries)
 
 
 def _parse_prompt(prompt, key: str, fail) -> dict[str, list[float]]:

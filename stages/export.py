@@ -52,7 +52,12 @@ def context(manifest, subject: str) -> dict:
         "description": manifest.description,
         "captures": {cid: str(path.relative_to(manifest.folder)) for cid, path in sorted(demos.items())},
         "objects": {
-            role: {"name": spec.name, "symmetry": spec.symmetry} for role, spec in manifest.objects.items()
+            role: {
+                "name": spec.name,
+                "symmetry": spec.symmetry,
+                **({"task_symmetry": spec.task_symmetry} if spec.task_symmetry else {}),
+            }
+            for role, spec in manifest.objects.items()
         },
     }
 

@@ -66,7 +66,14 @@ def test_symmetry_and_a_train_section(capture_folder):
     path.write_text(text)
     m = load_manifest(capture_folder)
     assert m.objects["target"].symmetry == "z" and m.objects["source"].symmetry is None
+    assert m.objects["target"].task_symmetry is None
     assert m.sections == {}
+    turned = text.replace("symmetry: z}", "symmetry: z, task_symmetry: z}")
+    path.write_text(turned)
+    assert load_manifest(capture_folder).objects["target"].task_symmetry == "z"
+    path.write_text(turned.replace("task_symmetry: z", "task_symmetry: x"))
+    with pytest.raises(InputError, match="task_symmetry: must be one of z or none"):
+        load_manifest(capture_folder)
     path.write_text(text + "train: true\n")
     assert load_manifest(capture_folder).sections == {"train": {}}
     path.write_text(text + "train: {steps: 50}\n")

@@ -43,6 +43,14 @@ class Symmetry:
 
     target_z: bool = False
     source_z: bool = False
+    # The task is the same for any turn of the target about z, though it does not look the same (the
+    # mug a kettle pours into): the policy faces its samples as for a symmetric target, nothing else.
+    target_turn: bool = False
+
+    @property
+    def faced(self) -> bool:
+        """Whether a sample is turned about the target's axis to face the source."""
+        return self.target_z or self.target_turn
 
 
 def rotation_z(angle: torch.Tensor) -> torch.Tensor:
@@ -71,9 +79,11 @@ def read_symmetries(folder: Path) -> dict[str, Symmetry]:
     out = {}
     for task in meta.get("tasks", []):
         objects = task.get("objects") or {}
+        target = objects.get("target") or {}
         out[task["task"]] = Symmetry(
-            target_z=(objects.get("target") or {}).get("symmetry") == "z",
+            target_z=target.get("symmetry") == "z",
             source_z=(objects.get("source") or {}).get("symmetry") == "z",
+            target_turn=target.get("task_symmetry") == "z",
         )
     return out
 

@@ -175,7 +175,7 @@ class Policy:
         if self.config.network.observe_start:
             poses = torch.cat([torch.from_numpy(h[:, :1]), poses], dim=1)
         symmetric = torch.tensor(
-            [self.symmetries.get(self._task_name(t), Symmetry()).target_z for t in tasks]
+            [self.symmetries.get(self._task_name(t), Symmetry()).faced for t in tasks]
         ).expand(len(poses))
         faced = torch.from_numpy(h[:, 0]) if self.config.network.face_start else poses[:, -1]
         turn = facing_turn(faced, symmetric)  # (B, 4, 4)
@@ -241,11 +241,14 @@ class Policy:
     def rollout(
         self, start_X_TS: np.ndarray, task: str, max_steps: int = 30, seed: int = 0, stage: int = 0
     ) -> Rollout:
-        """Predict → execute K → repeat, on the model's own output, until the end state fires."""
+        """Predict → execute K → repeat, on the model's own output, until the end state fires.
+
+        The end state is judged once the policy has acted: a task whose end is where it started (a
+        kettle put back after the pour) would otherwise be over before it began."""
         poses = [np.asarray(start_X_TS, dtype=np.float64)]
         ends = [self.end_probability(np.stack(poses), task, stage)]
         predictions = []
-        done = ends[-1] > self.config.end_threshold
+        done = False
         for step in range(max_steps):
             if done:
                 break

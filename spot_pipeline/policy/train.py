@@ -139,7 +139,7 @@ def train(
     embeddings = language.embed([tasks[n] for n in names])  # (n_tasks, 384)
     net = config.network
     samples = make_samples(demos, names, net.horizon, net.n_obs, net.observe_start)
-    target_z = torch.tensor([symmetries.get(n, Symmetry()).target_z for n in names])[samples.task]
+    target_z = torch.tensor([symmetries.get(n, Symmetry()).faced for n in names])[samples.task]
     source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[samples.task]
     normaliser = fit_normaliser(samples, target_z, net.face_start)
 

@@ -243,7 +243,7 @@ class Episode:
                     np.stack(history[:1] + history[-8:]), scene.assets.description, seed=c.seed + step
                 )
                 result.predictions.append(future)
-                if p_end > self.policy.config.end_threshold:
+                if step and p_end > self.policy.config.end_threshold:  # judged once it has acted
                     done = True
                     break
                 goals, X_WT_goal = future[: self.policy.config.execute], X_WT

@@ -306,6 +306,8 @@ def write_manifest(config: SynthConfig, out: Path, source: ObjectModel, target: 
     lines = [f"task: {task.name}", f"description: {task.description}", "objects:"]
     for role, model in (("source", source), ("target", target)):
         symmetry = ", symmetry: z" if model.symmetric_about_z else ""
+        if role == "target" and task.target_turn_free and not model.symmetric_about_z:
+            symmetry += ", task_symmetry: z"
         if config.objects == "mesh":
             lines.append(
                 f"  {role}: {{name: {model.name}, mesh: meshes/{model.name}.ply, units: m{symmetry}}}"

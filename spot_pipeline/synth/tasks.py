@@ -67,6 +67,7 @@ class TaskSpec:
     motion: Callable[[np.random.Generator, ObjectModel, ObjectModel, np.ndarray, float], Motion]
     grasp: Callable[[ObjectModel], Grasp]
     constraints: Callable[[ObjectModel, ObjectModel], dict]
+    target_turn_free: bool = False  # the task ignores how the target is turned about its axis
 
 
 def _hand_pose(point, finger_dir) -> np.ndarray:
@@ -178,7 +179,8 @@ def _pour_motion(rng, src, tgt, X_TS0, speed) -> Motion:
     tilt = np.radians(rng.uniform(60, 90))
     R_pour = _yaw(yaw)
     R_tilted = R_pour @ Rotation.from_rotvec([0, tilt, 0]).as_matrix()  # spout (+x) dips
-    rest = p0 + np.array([*rng.uniform(-0.03, 0.03, 2), 0])
+    # Put back where it stood, give or take a centimetre: the end of the task is its start.
+    rest = p0 + np.array([*rng.uniform(-0.01, 0.01, 2), 0])
     keys = [
         KeyPose(X_T_ctrl0, 0.0, "grasp"),
         KeyPose(make_pose(X_T_ctrl0[:3, :3], X_T_ctrl0[:3, 3] + [0, 0, 0.1]), 0.9 * speed, "lift"),
@@ -288,6 +290,7 @@ TASKS: dict[str, TaskSpec] = {
         _pour_motion,
         _pour_grasp,
         _pour_constraints,
+        target_turn_free=True,  # the mug's handle does not matter to a pour
     ),
     "plate-into-oven": TaskSpec(
         "plate-into-oven",
