@@ -3,15 +3,18 @@ demonstrations reaching the held-out demos' final poses."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
 from policy_fixtures import TINY, synthetic_demos
 
 from spot_pipeline.bench.train import pose_error, tilt_ok
+from spot_pipeline.dataset.native import META_FILE
 from spot_pipeline.errors import InputError
 from spot_pipeline.policy.conv import Conv1d, ConvTranspose1d, SameConv1d
-from spot_pipeline.policy.data import Normaliser, Symmetry, end_labels, make_samples
+from spot_pipeline.policy.data import Normaliser, Symmetry, end_labels, make_samples, read_symmetries
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.network import NetworkConfig
 from spot_pipeline.policy.policy import Policy
@@ -141,6 +144,25 @@ def test_end_state_fires_at_the_last_keyframe(mug_policy):
         ]
         fired = int(np.argmax(np.array(p) > 0.95)) if max(p) > 0.95 else None
         assert fired is not None and fired >= len(keys) - 2, p
+
+
+def test_the_end_state_is_judged_once_the_policy_has_acted(mug_policy):
+    policy, _, held_out = mug_policy
+    demo = held_out[0]
+    rollout = policy.rollout(demo.X_TS[-1], demo.task)  # started where the task ends
+    assert rollout.end_probability[0] > policy.config.end_threshold
+    assert len(rollout.X_TS) >= 2 and rollout.done
+
+
+def test_a_target_the_task_may_turn_is_faced_but_not_symmetric(tmp_path):
+    objects = {"source": {"name": "kettle", "symmetry": None}, "target": {"name": "mug", "symmetry": None}}
+    objects["target"]["task_symmetry"] = "z"
+    tasks = [{"task": "pour-water", "objects": objects}, {"task": "mug-on-coaster", "objects": {}}]
+    (tmp_path / META_FILE).write_text(json.dumps({"tasks": tasks}))
+    symmetries = read_symmetries(tmp_path)
+    pour = symmetries["pour-water"]
+    assert pour.faced and pour.target_turn and not pour.target_z  # scored and simulated as it looks
+    assert not symmetries["mug-on-coaster"].faced
 
 
 def test_checkpoint_round_trip_and_batched_predict(mug_policy, tmp_path):
