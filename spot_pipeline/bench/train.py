@@ -78,11 +78,11 @@ def held_out_truth(data: BenchData, captures: list[str]) -> list[dict]:
 
 
 def end_state_error(policy: Policy, demo: Demo) -> int | None:
-    """Keyframes between where the classifier first fires along a demo's own keyframes and its last
-    keyframe (None: it never fires)."""
+    """Keyframes between where the classifier first fires along a demo's own keyframes after the first
+    (a policy judges the end once it has acted) and its last keyframe (None: it never fires)."""
     keys = demo.keyframes
-    for i, k in enumerate(keys):
-        history = demo.X_TS[[0, keys[max(i - 1, 0)], k]]  # the start, the keyframe before, this one
+    for i, k in enumerate(keys[1:], start=1):
+        history = demo.X_TS[[0, keys[i - 1], k]]  # the start, the keyframe before, this one
         if policy.end_probability(history, demo.task) > policy.config.end_threshold:
             return i - (len(keys) - 1)
     return None
