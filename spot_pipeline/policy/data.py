@@ -73,6 +73,16 @@ def facing_turn(X_faced: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
     return rotation_z(-azimuth)
 
 
+def facing_turns(
+    start: torch.Tensor, current: torch.Tensor, symmetric: torch.Tensor, face_start: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 4, 4) twice: the turn a sample is seen in by the diffusion (facing the episode's start, or the
+    current pose) and by the end-state classifier (facing the current pose: whether the task is done
+    depends only on where the source is relative to the axis)."""
+    turn_now = facing_turn(current, symmetric)
+    return (facing_turn(start, symmetric) if face_start else turn_now), turn_now
+
+
 def read_symmetries(folder: Path) -> dict[str, Symmetry]:
     """Per task, the objects' symmetries as the export recorded them from the manifest."""
     meta = json.loads((Path(folder) / META_FILE).read_text())

@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 
 from spot_pipeline.errors import InputError
 from spot_pipeline.policy import language
-from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turn
+from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turns
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.network import NetworkConfig, PolicyNetwork
 
@@ -177,9 +177,8 @@ class Policy:
         symmetric = torch.tensor(
             [self.symmetries.get(self._task_name(t), Symmetry()).faced for t in tasks]
         ).expand(len(poses))
-        faced = torch.from_numpy(h[:, 0]) if self.config.network.face_start else poses[:, -1]
-        turn = facing_turn(faced, symmetric)  # (B, 4, 4)
-        turn_now = facing_turn(poses[:, -1], symmetric)
+        start = torch.from_numpy(h[:, 0])
+        turn, turn_now = facing_turns(start, poses[:, -1], symmetric, self.config.network.face_start)
         encoded = [self.normaliser.encode(X[:, None] @ poses).float() for X in (turn, turn_now)]
         return encoded[0], encoded[1], turn
 

@@ -19,7 +19,7 @@ from spot_pipeline.policy.data import (
     Normaliser,
     Samples,
     Symmetry,
-    facing_turn,
+    facing_turns,
     make_samples,
     rotation_z,
 )
@@ -83,7 +83,7 @@ def augment(
     obs: torch.Tensor,
     future: torch.Tensor,
     start: torch.Tensor,
-    target_z: torch.Tensor,
+    target_faced: torch.Tensor,
     source_z: torch.Tensor,
     config: TrainConfig,
     generator: torch.Generator,
@@ -106,19 +106,18 @@ def augment(
     )
     radius = torch.rand(B, obs.shape[1], 1, generator=generator, dtype=torch.float64) * config.noise_m
     noisy[..., :3, 3] = obs[..., :3, 3] + shift * radius
-    faced = start if config.network.face_start else noisy[:, -1]
-    left = facing_turn(faced, target_z)[:, None]  # (B, 1, 4, 4)
-    left_now = facing_turn(noisy[:, -1], target_z)[:, None]
+    left, left_now = (
+        X[:, None] for X in facing_turns(start, noisy[:, -1], target_faced, config.network.face_start)
+    )  # (B, 1, 4, 4) each
     return left @ noisy, left @ future, left_now @ noisy
 
 
-def fit_normaliser(samples: Samples, target_z: torch.Tensor, face_start: bool) -> Normaliser:
+def fit_normaliser(samples: Samples, target_faced: torch.Tensor, face_start: bool) -> Normaliser:
     """The translation range of the samples' poses as the network sees them (symmetric targets' samples
     turned to face the episode's start or the current pose)."""
     obs, future = torch.from_numpy(samples.obs), torch.from_numpy(samples.future)
-    faced = torch.from_numpy(samples.start) if face_start else obs[:, -1]
-    left = facing_turn(faced, target_z)[:, None]
-    left_now = facing_turn(obs[:, -1], target_z)[:, None]
+    start = torch.from_numpy(samples.start)
+    left, left_now = (X[:, None] for X in facing_turns(start, obs[:, -1], target_faced, face_start))
     positions = torch.cat(
         [(X @ Y)[..., :3, 3].reshape(-1, 3) for X, Y in ((left, obs), (left, future), (left_now, obs))]
     )
@@ -139,9 +138,9 @@ def train(
     embeddings = language.embed([tasks[n] for n in names])  # (n_tasks, 384)
     net = config.network
     samples = make_samples(demos, names, net.horizon, net.n_obs, net.observe_start)
-    target_z = torch.tensor([symmetries.get(n, Symmetry()).faced for n in names])[samples.task]
+    target_faced = torch.tensor([symmetries.get(n, Symmetry()).faced for n in names])[samples.task]
     source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[samples.task]
-    normaliser = fit_normaliser(samples, target_z, net.face_start)
+    normaliser = fit_normaliser(samples, target_faced, net.face_start)
 
     deterministic = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
@@ -150,7 +149,7 @@ def train(
         generator = torch.Generator().manual_seed(config.seed)
         network = PolicyNetwork(config.network)
         history = _optimise(
-            network, samples, embeddings, normaliser, (target_z, source_z), config, generator, on_step
+            network, samples, embeddings, normaliser, (target_faced, source_z), config, generator, on_step
         )
     finally:
         torch.use_deterministic_algorithms(deterministic)
@@ -178,7 +177,7 @@ def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, 
     stage_all = torch.from_numpy(samples.stage)
     task_all = torch.from_numpy(samples.task)
     lang_all = torch.from_numpy(embeddings)[task_all]  # (N, 384)
-    target_z, source_z = turns_about_z  # (N,) bool each: the sample's target, source is symmetric
+    target_faced, source_z = turns_about_z  # (N,) bool each: the sample's target is faced, source symmetric
     positives = float(end_all.sum())
     pos_weight = config.end_pos_weight
     if pos_weight is None:
@@ -211,7 +210,7 @@ def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, 
         idx = order[cursor : cursor + config.batch_size]
         cursor += config.batch_size
         obs, future, obs_now = augment(
-            obs_all[idx], future_all[idx], start_all[idx], target_z[idx], source_z[idx], config, generator
+            obs_all[idx], future_all[idx], start_all[idx], target_faced[idx], source_z[idx], config, generator
         )
         obs_v, future_v, obs_now_v = (normaliser.encode(X).float() for X in (obs, future, obs_now))
         # (B, n, 9), (B, H, 9), (B, n, 9)
