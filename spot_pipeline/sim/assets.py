@@ -53,6 +53,11 @@ class TaskAssets:
         """Per demo (K, 4, 4) its keyframes."""
         return [d.X_TS[d.keyframes] for d in self.demos]
 
+    def nearest_path(self, X_TS: np.ndarray) -> np.ndarray:
+        """(K, 4, 4) the keyframes of the demo that started nearest to X_TS."""
+        distances = [np.linalg.norm(X[:3, 3] - X_TS[:3, 3]) for X in self.starts]
+        return self.keyframe_paths()[int(np.argmin(distances))]
+
 
 def _mesh(folder: Path, entry: dict, role: str) -> trimesh.Trimesh:
     relative = entry.get("mesh")

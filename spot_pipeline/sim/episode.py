@@ -17,6 +17,7 @@ from spot_pipeline.sim.checks import Outcome, TaskCheck
 from spot_pipeline.sim.perception import Perception, PerceptionConfig
 from spot_pipeline.sim.robot import GRASP_LINK
 from spot_pipeline.sim.scene import Scene
+from spot_pipeline.trajectory.canonical import average_pose
 
 POLICY, REPLAY = "policy", "replay"
 NONE, SLIP, MOVE_TARGET = "none", "slip", "move-target"
@@ -37,11 +38,14 @@ class EpisodeConfig:
     max_steps: int = 25
     regrasp_m: float = 0.004  # X_SE is re-estimated when the tracked grasp moved more than this
     regrasp_deg: float = 3.0
+    measure_lift_m: float = 0.02  # the grasp X_SE is measured with the source lifted this far
     tracking_error_m: float = 0.02  # an estimate off by more than this while acting is a tracking failure
     tracking_error_deg: float = 15.0
     pregrasp_m: float = 0.08
     retreat_m: float = 0.1
     settle_s: float = 1.0
+    target_moved_m: float = 0.01  # a target observed this far from its average has moved: start afresh
+    target_moved_deg: float = 5.0
     weld: bool = False  # debugging only: weld the source to the hand instead of holding it by friction
     seed: int = 0
 
@@ -75,6 +79,27 @@ def _pose_error(X_a: np.ndarray, X_b: np.ndarray, symmetric_z: bool = False) -> 
     return float(np.linalg.norm(X_a[:3, 3] - X_b[:3, 3])), float(np.degrees(angle))
 
 
+class StaticPose:
+    """A pose averaged over its observations since it last moved, as the canonicalize stage averages a
+    static target: the target frame's noise, which a lever arm multiplies, averages out, while a moved
+    target is followed at once."""
+
+    def __init__(self, moved_m: float, moved_deg: float) -> None:
+        self.moved_m, self.moved_deg = moved_m, moved_deg
+        self.seen: list[np.ndarray] = []
+        self.mean: np.ndarray | None = None
+
+    def update(self, X: np.ndarray) -> np.ndarray:
+        """Add an observation (4, 4); returns the average."""
+        if self.mean is not None:
+            m, deg = _pose_error(X, self.mean)
+            if m > self.moved_m or deg > self.moved_deg:
+                self.seen = []
+        self.seen.append(X)
+        self.mean = average_pose(np.stack(self.seen))
+        return self.mean
+
+
 class Episode:
     """Runs one episode in a scene; `controller` is a Policy or, for the replay baseline, None."""
 
@@ -89,6 +114,7 @@ class Episode:
         self.X_ES_grasped: np.ndarray | None = None  # true source-in-hand pose after closing, and at release
         self.X_ES_released: np.ndarray | None = None
         self.weld: int | None = None
+        self.target = StaticPose(config.target_moved_m, config.target_moved_deg)
 
     # --- the world advancing ---------------------------------------------------------------------
 
@@ -110,6 +136,7 @@ class Episode:
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
         """Believed (X_WS, X_WT), with the tracking error against the truth kept."""
         X_WS, X_WT = self.perception.poses()
+        X_WT = self.target.update(X_WT)
         symmetry = self.scene.assets.symmetry
         pairs = ((X_WS, self.scene.X_WS(), symmetry.source_z), (X_WT, self.scene.X_WT(), symmetry.target_z))
         for est, true, symmetric in pairs:
@@ -123,19 +150,31 @@ class Episode:
     def _grasp(self, X_WS: np.ndarray, grasps: list[grasping.Grasp]) -> grasping.Grasp | None:
         scene, robot = self.scene, self.scene.robot
 
-        def reachable(X_WE: np.ndarray) -> bool:
-            back = X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m])
-            return all(robot.reach_error(X)[0] < 0.01 and robot.reach_error(X)[1] < 0.1 for X in (X_WE, back))
+        X_WT = scene.X_WT()
+        path_X_TS = scene.assets.nearest_path(invert(X_WT) @ X_WS)
 
-        chosen = grasping.choose(
-            grasps,
-            X_WS,
-            0.0,
-            scene.assets.source,
-            scene.assets.target_surface,
-            scene.assets.keyframe_paths(),
-            feasible=reachable,
-        )
+        def reachable(X_WE: np.ndarray, along_path: bool) -> bool:
+            poses = [X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m]), X_WE]
+            if along_path:  # the hand must also reach every keyframe of the nearest demo, in turn
+                X_SE = invert(X_WS) @ X_WE
+                poses += [X_WT @ X_TS @ X_SE for X_TS in path_X_TS]
+            miss_m, miss_rad = robot.path_reach_error(np.stack(poses))
+            return miss_m < 0.01 and miss_rad < 0.1
+
+        # A grasp the arm can carry through the demonstrated motion (a kettle's pour asks the wrist to turn
+        # far), or, where none can, one it can at least pick up with.
+        for along_path in (True, False):
+            chosen = grasping.choose(
+                grasps,
+                X_WS,
+                0.0,
+                scene.assets.source,
+                scene.assets.target_surface,
+                scene.assets.keyframe_paths(),
+                feasible=lambda X_WE, along=along_path: reachable(X_WE, along),
+            )
+            if chosen is not None:
+                break
         if chosen is None:
             return None
         X_WE = X_WS @ chosen.X_SE
@@ -219,9 +258,14 @@ class Episode:
             return self._finish(start_X_TS, GRASP, "no reachable grasp clears the table and the target")
         result.grasp_width = chosen.width
         X_WS, X_WT = self.observe()
-        X_SE = invert(X_WS) @ scene.robot.X_WE()
         X_WT_fixed = X_WT
         history = [invert(X_WT) @ X_WS]
+        if c.measure_lift_m > 0:  # the object settles in the fingers once its weight hangs on them
+            scene.robot.move_to(
+                make_pose(t=[0, 0, c.measure_lift_m]) @ scene.robot.X_WE(), self.step, scene.dt
+            )
+            X_WS, X_WT = self.observe()
+        X_SE = invert(X_WS) @ scene.robot.X_WE()
         done = False
         plan = list(replay_X_TS[1:]) if replay_X_TS is not None else None
         for step in range(c.max_steps):

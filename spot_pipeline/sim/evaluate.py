@@ -84,12 +84,6 @@ def _runs(config: EvaluateConfig, tasks: list[str], baseline: bool) -> list[Run]
     return runs
 
 
-def _nearest_demo(assets: TaskAssets, X_TS: np.ndarray) -> np.ndarray:
-    """The keyframes of the demo that started nearest to X_TS."""
-    distances = [np.linalg.norm(X[:3, 3] - X_TS[:3, 3]) for X in assets.starts]
-    return assets.keyframe_paths()[int(np.argmin(distances))]
-
-
 def run_episode(
     assets: TaskAssets,
     check: TaskCheck,
@@ -123,7 +117,7 @@ def run_episode(
             recorder = EpisodeRecorder(record, f"eval/{run.task}/{run.method}-{run.mode}-{run.perturbation}")
             recorder.start(episode)
             episode.on_frame = recorder
-        replay = _nearest_demo(assets, scene.X_TS()) if policy is None else None
+        replay = assets.nearest_path(scene.X_TS()) if policy is None else None
         result = episode.run(grasps, replay)
         if recorder is not None:
             recorder.finish(episode)

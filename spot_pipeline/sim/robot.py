@@ -105,14 +105,21 @@ class Panda:
     def reach_error(self, X_WE: np.ndarray) -> tuple[float, float]:
         """By how much (m, rad) the IK solution misses a gripper pose. Moves the joints there and back, so
         it is for planning between physics steps, not during them."""
+        return self.path_reach_error(X_WE[None])
+
+    def path_reach_error(self, X_WEs: np.ndarray) -> tuple[float, float]:
+        """The worst miss (m, rad) of the IK along gripper poses (N, 4, 4) visited in turn, each solved
+        from the one before as the arm would move. For planning, like reach_error."""
         saved = self.joints()
-        for _ in range(3):  # from its own solution the IK gets closer
-            joints = self.ik(X_WE, iterations=100)
-            self.set_joints(joints)
-        reached = self.X_WE()
+        worst_m = worst_rad = 0.0
+        for X_WE in X_WEs:
+            for _ in range(3):
+                self.set_joints(self.ik(X_WE, iterations=100))
+            reached = self.X_WE()
+            worst_m = max(worst_m, float(np.linalg.norm(reached[:3, 3] - X_WE[:3, 3])))
+            worst_rad = max(worst_rad, float(rotation_distance(reached[:3, :3], X_WE[:3, :3])))
         self.set_joints(saved)
-        miss_m = float(np.linalg.norm(reached[:3, 3] - X_WE[:3, 3]))
-        return miss_m, float(rotation_distance(reached[:3, :3], X_WE[:3, :3]))
+        return worst_m, worst_rad
 
     def set_joints(self, joints: np.ndarray) -> None:
         """Put the arm at these joint angles at once (no physics)."""
