@@ -46,7 +46,10 @@ class TrainConfig:
     warmup_steps: int = 100
     ema_power: float = 0.75
     noise_deg: float = 5.0  # observed poses are perturbed by up to this turn …
-    noise_m: float = 0.001  # … and this shift; the targets stay the demo's keyframes
+    # … and this shift; the targets stay the demo's keyframes. 5 mm, not 1: in closed loop the observed
+    # pose is off by a few millimetres (tracking, and the object settling in the fingers), and a policy
+    # that has never seen that mistakes a kettle being lifted for one being put back.
+    noise_m: float = 0.005
     end_pos_weight: float | None = None  # BCE weight of end-state positives; None: balance the classes
     seed: int = 0
 
