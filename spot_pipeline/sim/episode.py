@@ -147,10 +147,10 @@ class Episode:
 
     # --- phases ----------------------------------------------------------------------------------
 
-    def _grasp(self, X_WS: np.ndarray, grasps: list[grasping.Grasp]) -> grasping.Grasp | None:
+    def _grasp(
+        self, X_WS: np.ndarray, X_WT: np.ndarray, grasps: list[grasping.Grasp]
+    ) -> grasping.Grasp | None:
         scene, robot = self.scene, self.scene.robot
-
-        X_WT = scene.X_WT()
         path_X_TS = scene.assets.nearest_path(invert(X_WT) @ X_WS)
 
         def reachable(X_WE: np.ndarray, along_path: bool) -> bool:
@@ -253,7 +253,7 @@ class Episode:
         self.perception = Perception(scene, c.perception, self.rng)
         start_X_TS = scene.X_TS()
         X_WS, X_WT = self.observe()
-        chosen = self._grasp(X_WS, grasps)
+        chosen = self._grasp(X_WS, X_WT, grasps)
         if chosen is None:
             return self._finish(start_X_TS, GRASP, "no reachable grasp clears the table and the target")
         result.grasp_width = chosen.width
