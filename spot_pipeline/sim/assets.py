@@ -55,8 +55,8 @@ class TaskAssets:
 
     def nearest_path(self, X_TS: np.ndarray) -> np.ndarray:
         """(K, 4, 4) the keyframes of the demo that started nearest to X_TS."""
-        distances = [np.linalg.norm(X[:3, 3] - X_TS[:3, 3]) for X in self.starts]
-        return self.keyframe_paths()[int(np.argmin(distances))]
+        nearest = self.demos[int(np.argmin(np.linalg.norm(self.starts[:, :3, 3] - X_TS[:3, 3], axis=1)))]
+        return nearest.X_TS[nearest.keyframes]
 
 
 def _mesh(folder: Path, entry: dict, role: str) -> trimesh.Trimesh:

@@ -102,14 +102,10 @@ class Panda:
         )
         return np.clip(np.array(solution[:7]), self.lower, self.upper)
 
-    def reach_error(self, X_WE: np.ndarray) -> tuple[float, float]:
-        """By how much (m, rad) the IK solution misses a gripper pose. Moves the joints there and back, so
-        it is for planning between physics steps, not during them."""
-        return self.path_reach_error(X_WE[None])
-
     def path_reach_error(self, X_WEs: np.ndarray) -> tuple[float, float]:
         """The worst miss (m, rad) of the IK along gripper poses (N, 4, 4) visited in turn, each solved
-        from the one before as the arm would move. For planning, like reach_error."""
+        from the one before as the arm would move. Moves the joints there and back, so it is for
+        planning between physics steps, not during them."""
         saved = self.joints()
         worst_m = worst_rad = 0.0
         for X_WE in X_WEs:
