@@ -17,9 +17,11 @@ from spot_pipeline.policy.data import Symmetry
 from spot_pipeline.sim import grasp as grasping
 from spot_pipeline.sim.assets import TaskAssets
 from spot_pipeline.sim.checks import PLACE, POUR, TaskCheck
-from spot_pipeline.sim.episode import StaticPose
+from spot_pipeline.sim.episode import Episode, EpisodeConfig, StaticPose
 from spot_pipeline.sim.evaluate import REPLAY, SPOT, EvaluateConfig, Run, run_episode
+from spot_pipeline.sim.perception import Perception
 from spot_pipeline.sim.robot import Panda
+from spot_pipeline.sim.scene import Scene
 from spot_pipeline.synth.tasks import TASKS, task_objects
 
 
@@ -143,5 +145,44 @@ def test_the_arm_says_which_paths_it_cannot_follow():
         far = np.stack([make_pose(X_WE[:3, :3], X_WE[:3, 3] + [1.5 * s, 0, 0]) for s in (0.5, 1.0)])
         assert robot.path_reach_error(far)[0] > 0.3  # 1.5 m out: beyond the arm
         assert np.allclose(robot.X_WE(), X_WE, atol=1e-6)  # planning leaves the arm where it was
+        elbow = pb.getLinkState(robot.body, 3, physicsClientId=client)[0]
+        wall = pb.createMultiBody(
+            0,
+            pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.05] * 3, physicsClientId=client),
+            basePosition=elbow,
+            physicsClientId=client,
+        )
+        assert robot.path_reach_error(lifted, avoid=(wall,))[0] == np.inf  # the arm would pass through it
     finally:
         pb.disconnect(client)
+
+
+@pytest.fixture(scope="module")
+def plate() -> TaskAssets:
+    return assets_of("plate-into-oven", synthetic_demos("plate-into-oven", 3, seed=2))
+
+
+def test_a_plate_lying_flat_is_raised_on_a_riser_and_lifted_by_its_rim(plate, mug, mug_grasps):
+    config = grasping.GraspConfig(samples=400)
+    grasps = grasping.candidates(plate.source, config, symmetric_z=True)
+    assert len(grasps) % config.symmetry_turns == 0
+    flat = make_pose(t=[0.0, 0.0, -plate.source.bounds[0, 2]])
+    assert grasping.riser_height(grasps, flat, plate.source) > 0.05  # the hand reaches 6 cm below the rim
+    assert grasping.riser_height(mug_grasps, flat, mug.source) == 0.0  # a mug is taken off the table
+    # The demos' keyframes below the riser's top are not on the raised plate's path.
+    path = plate.nearest_path(plate.starts[0], raised_m=0.1)
+    assert np.all((path[1:, :3, 3] - path[0, :3, 3]) @ plate.up_T >= 0.1)
+
+    scene = Scene(plate, np.random.default_rng(0), grasps=grasps)
+    try:
+        bottom = transform_points(scene.X_WS(), plate.source.vertices)[:, 2].min()
+        assert scene.riser_m > 0.05 and bottom == pytest.approx(scene.riser_m, abs=0.005)
+        episode = Episode(scene, TaskCheck(plate), None, EpisodeConfig())
+        scene.settle(0.3)
+        episode.perception = Perception(scene, episode.config.perception, episode.rng)
+        assert episode._grasp(scene.X_WS(), scene.X_WT(), grasps) is not None
+        z0 = scene.X_WS()[2, 3]
+        scene.robot.move_to(make_pose(t=[0, 0, 0.04]) @ scene.robot.X_WE(), episode.step, scene.dt)
+        assert scene.X_WS()[2, 3] - z0 > 0.03  # it came up with the hand
+    finally:
+        scene.close()

@@ -49,14 +49,23 @@ class TaskAssets:
         """The target's sampled surface, for grasp clearance (computed once per task)."""
         return TargetSurface.of(self.target)
 
-    def keyframe_paths(self) -> list[np.ndarray]:
-        """Per demo (K, 4, 4) its keyframes."""
-        return [d.X_TS[d.keyframes] for d in self.demos]
+    def keyframe_paths(self, raised_m: float = 0.0) -> list[np.ndarray]:
+        """Per demo (K, 4, 4) its keyframes; for a source starting raised_m above the table (on a riser),
+        without those it passed on its way up below that height."""
+        return [self._rising(d.X_TS[d.keyframes], raised_m) for d in self.demos]
 
-    def nearest_path(self, X_TS: np.ndarray) -> np.ndarray:
-        """(K, 4, 4) the keyframes of the demo that started nearest to X_TS."""
-        nearest = self.demos[int(np.argmin(np.linalg.norm(self.starts[:, :3, 3] - X_TS[:3, 3], axis=1)))]
-        return nearest.X_TS[nearest.keyframes]
+    def nearest_path(self, X_TS: np.ndarray, raised_m: float = 0.0) -> np.ndarray:
+        """(K, 4, 4) the keyframes of the demo that started nearest to X_TS, as in keyframe_paths."""
+        starts = self.starts[:, :3, 3] + raised_m * self.up_T
+        nearest = self.demos[int(np.argmin(np.linalg.norm(starts - X_TS[:3, 3], axis=1)))]
+        return self._rising(nearest.X_TS[nearest.keyframes], raised_m)
+
+    def _rising(self, path: np.ndarray, raised_m: float) -> np.ndarray:
+        if raised_m <= 0:
+            return path
+        heights = (path[:, :3, 3] - path[0, :3, 3]) @ self.up_T
+        above = np.flatnonzero(heights[1:] >= raised_m) + 1
+        return np.concatenate([path[:1], path[above[0] :] if len(above) else path[:0]])
 
 
 def _mesh(folder: Path, entry: dict, role: str) -> trimesh.Trimesh:

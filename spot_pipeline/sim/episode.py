@@ -147,18 +147,19 @@ class Episode:
 
     # --- phases ----------------------------------------------------------------------------------
 
-    def _grasp(
+    def _choose(
         self, X_WS: np.ndarray, X_WT: np.ndarray, grasps: list[grasping.Grasp]
     ) -> grasping.Grasp | None:
+        """The grasp for the source at X_WS and the target at X_WT, or None where the arm reaches none."""
         scene, robot = self.scene, self.scene.robot
-        path_X_TS = scene.assets.nearest_path(invert(X_WT) @ X_WS)
+        path_X_TS = scene.assets.nearest_path(invert(X_WT) @ X_WS, scene.riser_m)
 
         def reachable(X_WE: np.ndarray, along_path: bool) -> bool:
             poses = [X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m]), X_WE]
-            if along_path:  # the hand must also reach every keyframe of the nearest demo, in turn
+            if along_path:  # the hand must also reach the nearest demo's keyframes after its start, in turn
                 X_SE = invert(X_WS) @ X_WE
-                poses += [X_WT @ X_TS @ X_SE for X_TS in path_X_TS]
-            miss_m, miss_rad = robot.path_reach_error(np.stack(poses))
+                poses += [X_WT @ X_TS @ X_SE for X_TS in path_X_TS[1:]]
+            miss_m, miss_rad = robot.path_reach_error(np.stack(poses), avoid=(scene.target,))
             return miss_m < 0.01 and miss_rad < 0.1
 
         # A grasp the arm can carry through the demonstrated motion (a kettle's pour asks the wrist to turn
@@ -170,11 +171,19 @@ class Episode:
                 0.0,
                 scene.assets.source,
                 scene.assets.target_surface,
-                scene.assets.keyframe_paths(),
+                scene.assets.keyframe_paths(scene.riser_m),
                 feasible=lambda X_WE, along=along_path: reachable(X_WE, along),
+                obstacle_W=scene.riser_W,
             )
             if chosen is not None:
                 break
+        return chosen
+
+    def _grasp(
+        self, X_WS: np.ndarray, X_WT: np.ndarray, grasps: list[grasping.Grasp]
+    ) -> grasping.Grasp | None:
+        scene, robot = self.scene, self.scene.robot
+        chosen = self._choose(X_WS, X_WT, grasps)
         if chosen is None:
             return None
         X_WE = X_WS @ chosen.X_SE
@@ -250,6 +259,10 @@ class Episode:
         """Grasp, act, release, settle and judge. replay_X_TS (K, 4, 4): the replay baseline's keyframes."""
         scene, c, result = self.scene, self.config, self.result
         scene.settle(0.3)
+        # The robot is set up on the side of the table from which it can reach a grasp, as a person would
+        # place it; the episode then chooses its grasp from what it observes.
+        if self._choose(scene.X_WS(), scene.X_WT(), grasps) is None:
+            scene.switch_sides()
         self.perception = Perception(scene, c.perception, self.rng)
         start_X_TS = scene.X_TS()
         X_WS, X_WT = self.observe()

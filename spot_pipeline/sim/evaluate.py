@@ -96,7 +96,7 @@ def run_episode(
 ) -> EpisodeResult:
     """One episode of one cell; the scene depends only on (seed, task, index), so cells are paired."""
     scene_seed = [config.seed, index, sum(map(ord, run.task))]
-    scene = Scene(assets, np.random.default_rng(scene_seed), config.scene)
+    scene = Scene(assets, np.random.default_rng(scene_seed), config.scene, grasps=grasps)
     recorder = None
     try:
         episode = Episode(
@@ -117,7 +117,7 @@ def run_episode(
             recorder = EpisodeRecorder(record, f"eval/{run.task}/{run.method}-{run.mode}-{run.perturbation}")
             recorder.start(episode)
             episode.on_frame = recorder
-        replay = assets.nearest_path(scene.X_TS()) if policy is None else None
+        replay = assets.nearest_path(scene.X_TS(), scene.riser_m) if policy is None else None
         result = episode.run(grasps, replay)
         if recorder is not None:
             recorder.finish(episode)
@@ -173,7 +173,9 @@ def evaluate(
             raise InputError(Path(model), f"the model was not trained on {name!r}")
     runs = _runs(config, names, baseline is not None)
     checks = {t: TaskCheck(assets[t], config.check) for t in names}
-    grasps = {t: grasping.candidates(assets[t].source) for t in names}
+    grasps = {
+        t: grasping.candidates(assets[t].source, symmetric_z=assets[t].symmetry.source_z) for t in names
+    }
     policies = {SPOT: policy, POINT_TRACKING: baseline, REPLAY: None}
     started = time.perf_counter()
     cells, seconds = {}, {}

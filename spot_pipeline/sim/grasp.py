@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import invert, make_pose, transform_points
 
@@ -31,8 +32,12 @@ class GraspConfig:
     max_width_m: float = 0.07
     antipodal_deg: float = 15.0
     approaches: int = 12  # approach directions tried around each closing axis
+    symmetry_turns: int = 12  # turns of each grasp about a symmetric source's axis
     clearance_m: float = 0.003  # the hand keeps this far from surfaces it does not hold
     table_clearance_m: float = 0.006
+    table_grasps: int = 5  # a source with fewer grasps than this clear of the table starts on a riser
+    riser_grasps: int = 50  # that lifts it until this many clear
+    riser_margin_m: float = 0.01  # and this much more, for the error of the observed pose
 
 
 @dataclass
@@ -77,8 +82,12 @@ def _frame(centre: np.ndarray, closing: np.ndarray, approach: np.ndarray) -> np.
     return make_pose(np.stack([np.cross(y, z), y, z], axis=1), centre)
 
 
-def candidates(mesh: trimesh.Trimesh, config: GraspConfig | None = None, seed: int = 0) -> list[Grasp]:
-    """Antipodal grasps on the mesh that clear the mesh itself, every approach around each pair."""
+def candidates(
+    mesh: trimesh.Trimesh, config: GraspConfig | None = None, seed: int = 0, symmetric_z: bool = False
+) -> list[Grasp]:
+    """Antipodal grasps on the mesh that clear the mesh itself, every approach around each pair; for a
+    mesh that looks the same turned about its z axis, each also turned about it (a plate's rim is held
+    on the side away from the oven, wherever the samples fell)."""
     config = config or GraspConfig()
     points, faces = trimesh.sample.sample_surface(mesh, config.samples, seed=seed)
     normals = mesh.face_normals[faces]
@@ -105,6 +114,10 @@ def candidates(mesh: trimesh.Trimesh, config: GraspConfig | None = None, seed: i
             if _gripper_hits(near_E[~pinched], width / 2, config.clearance_m, open_fingers=True):
                 continue
             out.append(Grasp(X_SE, width))
+    if symmetric_z:
+        turns = np.linspace(0, 2 * np.pi, config.symmetry_turns, endpoint=False)
+        turned = Rotation.from_rotvec(np.outer(turns, [0.0, 0.0, 1.0])).as_matrix()
+        out = [Grasp(make_pose(R) @ g.X_SE, g.width) for R in turned for g in out]
     return out
 
 
@@ -123,6 +136,25 @@ class TargetSurface:
         return cls(points, cKDTree(points), float(target.bounds[0, 2]))
 
 
+def riser_height(
+    grasps: list[Grasp], X_WS: np.ndarray, source: trimesh.Trimesh, config: GraspConfig | None = None
+) -> float:
+    """How far the source, resting on the table at X_WS, must be raised for `riser_grasps` of the grasps
+    to clear the table; 0 where `table_grasps` already do. A parallel gripper cannot pinch a plate lying
+    flat, whose rim a hand lifts by sliding fingers under it."""
+    config = config or GraspConfig()
+    if not grasps:
+        return 0.0
+    bottom = transform_points(X_WS, source.vertices)[:, 2].min()
+    corners = gripper_corners()
+    lowest = np.array([transform_points(X_WS @ g.X_SE, corners)[:, 2].min() for g in grasps]) - bottom
+    needed = np.sort(config.table_clearance_m - lowest)
+    if np.sum(needed <= 0) >= min(config.table_grasps, len(grasps)):
+        return 0.0
+    needed = needed[min(config.riser_grasps, len(grasps)) - 1]
+    return float(np.ceil((needed + config.riser_margin_m) / 0.01) * 0.01)
+
+
 def choose(
     grasps: list[Grasp],
     X_WS: np.ndarray,
@@ -132,11 +164,13 @@ def choose(
     paths_X_TS: list[np.ndarray],
     config: GraspConfig | None = None,
     feasible=None,
-    limit: int = 60,
+    limit: int = 300,
+    obstacle_W: np.ndarray | None = None,
 ) -> Grasp | None:
     """The best grasp for the source resting at X_WS: approached from above where possible, near the
-    centre of mass, clear of the table, and clear of the target along every demonstrated path
-    (paths_X_TS: per demo (K, 4, 4) source-in-target keyframes). `feasible(X_WE)` may veto (reach)."""
+    centre of mass, clear of the table (and of obstacle_W (N, 3), points on what the source stands on),
+    and clear of the target along every demonstrated path (paths_X_TS: per demo (K, 4, 4) source-in-target
+    keyframes). `feasible(X_WE)` may veto (reach)."""
     config = config or GraspConfig()
     if not grasps:
         return None
@@ -148,6 +182,10 @@ def choose(
     for g in grasps:
         X_WE = X_WS @ g.X_SE
         if transform_points(X_WE, corners)[:, 2].min() < table_z + config.table_clearance_m:
+            continue
+        if obstacle_W is not None and _gripper_hits(
+            transform_points(invert(X_WE), obstacle_W), g.width / 2, config.clearance_m, open_fingers=True
+        ):
             continue
         top_down = float(X_WE[:3, 2] @ down)
         lever = float(np.linalg.norm((g.X_SE[:3, 3] - centre_S)[:2])) / size
@@ -171,10 +209,12 @@ def choose(
 
 
 def _clear_share(g, paths_X_TS, corners, target: TargetSurface, reach, config) -> float:
-    """Mean over the demos of the share of their keyframes the hand gets through before touching the
-    target (1: clear throughout)."""
+    """Mean over the demos of the share of their keyframes after the start (where the source stands now,
+    which may not be where it stood in the demo) the hand gets through before touching the target or the
+    table (1: clear throughout)."""
     shares = []
     for X_TS in paths_X_TS:
+        X_TS = X_TS[1:]
         clear = 0
         for X in X_TS:
             X_TE = X @ g.X_SE

@@ -102,20 +102,30 @@ class Panda:
         )
         return np.clip(np.array(solution[:7]), self.lower, self.upper)
 
-    def path_reach_error(self, X_WEs: np.ndarray) -> tuple[float, float]:
+    def path_reach_error(self, X_WEs: np.ndarray, avoid: tuple[int, ...] = ()) -> tuple[float, float]:
         """The worst miss (m, rad) of the IK along gripper poses (N, 4, 4) visited in turn, each solved
-        from the one before as the arm would move. Moves the joints there and back, so it is for
-        planning between physics steps, not during them."""
+        from the one before as the arm would move; infinite where the arm (the hand aside) would pass
+        through one of the bodies `avoid`. Moves the joints there and back, so it is for planning
+        between physics steps, not during them."""
         saved = self.joints()
         worst_m = worst_rad = 0.0
         for X_WE in X_WEs:
             for _ in range(3):
                 self.set_joints(self.ik(X_WE, iterations=100))
+            if any(self._touches(body) for body in avoid):
+                worst_m = worst_rad = float("inf")
+                break
             reached = self.X_WE()
             worst_m = max(worst_m, float(np.linalg.norm(reached[:3, 3] - X_WE[:3, 3])))
             worst_rad = max(worst_rad, float(rotation_distance(reached[:3, :3], X_WE[:3, :3])))
         self.set_joints(saved)
         return worst_m, worst_rad
+
+    def _touches(self, body: int) -> bool:
+        return any(
+            pb.getClosestPoints(self.body, body, 0.0, linkIndexA=link, physicsClientId=self.client)
+            for link in range(len(ARM) + 1)
+        )
 
     def set_joints(self, joints: np.ndarray) -> None:
         """Put the arm at these joint angles at once (no physics)."""

@@ -10,10 +10,11 @@ import pybullet as pb
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.camera import look_at
-from spot_pipeline.geometry import invert, make_pose, transform_points
+from spot_pipeline.geometry import invert, make_pose, pose_to_quat, transform_points
 from spot_pipeline.sim.assets import TaskAssets
 from spot_pipeline.sim.bodies import add_object, body_pose, light_urdf
 from spot_pipeline.sim.camera import CameraConfig, SimCamera
+from spot_pipeline.sim.grasp import riser_height
 from spot_pipeline.sim.quiet import quiet_stdout
 from spot_pipeline.sim.robot import URDF, MotionLimits, Panda
 
@@ -57,6 +58,7 @@ class Scene:
         rng: np.random.Generator,
         config: SceneConfig | None = None,
         asset_dir: Path | None = None,
+        grasps: list | None = None,
     ) -> None:
         self.assets, self.config = assets, config or SceneConfig()
         self.client = pb.connect(pb.DIRECT)
@@ -86,6 +88,12 @@ class Scene:
         X_TS[:3, :3] = X_TS[:3, :3] @ spin
         X_WS = X_WT @ X_TS
         X_WS[2, 3] += -transform_points(X_WS, assets.source.vertices)[:, 2].min() + 0.002
+        # A source no grasp can take off the table (a plate lying flat) starts on a riser under its foot.
+        self.riser_W: np.ndarray | None = None  # (N, 3) points on the riser, for the grasp's clearance
+        self.riser_m = riser_height(grasps, X_WS, assets.source) if grasps else 0.0
+        if self.riser_m > 0:
+            self.riser_W = self._riser(transform_points(X_WS, assets.source.vertices), self.riser_m)
+            X_WS[2, 3] += self.riser_m
         with quiet_stdout():
             self.target = add_object(self.client, assets.target, X_WT, asset_dir, dynamic=False)
             self.source = add_object(
@@ -109,17 +117,61 @@ class Scene:
         side = np.cross([0.0, 0.0, 1.0], across)
         if rng.random() < 0.5:
             side = -side
-        base = middle - side * self.config.robot_distance_m
-        X_WB = make_pose(_yaw(np.arctan2(side[1], side[0])), base)
-        self.robot = Panda(self.client, X_WB, self.config.limits, light_urdf(URDF, asset_dir))
+        self._middle, self._across = middle, across
+        self.robot = Panda(self.client, self._base(side), self.config.limits, light_urdf(URDF, asset_dir))
+        self._face(side, move=False)
 
+    def _base(self, side: np.ndarray) -> np.ndarray:
+        return make_pose(
+            _yaw(np.arctan2(side[1], side[0])), self._middle - side * self.config.robot_distance_m
+        )
+
+    def _face(self, side: np.ndarray, move: bool = True) -> None:
+        """Put the robot on one side of the source–target line and the camera opposite it."""
+        self.side = side
+        middle = self._middle
+        if move:
+            q, t = pose_to_quat(self._base(side))
+            pb.resetBasePositionAndOrientation(
+                self.robot.body, t.tolist(), q.tolist(), physicsClientId=self.client
+            )
         elevation = np.radians(self.config.camera_elevation_deg)
         azimuth = np.radians(self.config.camera_azimuth_deg)
-        view = np.cos(azimuth) * side + np.sin(azimuth) * across
+        view = np.cos(azimuth) * side + np.sin(azimuth) * self._across
         eye = middle + self.config.camera_distance_m * (view * np.cos(elevation) + [0, 0, np.sin(elevation)])
         self.camera = SimCamera(
             self.client, look_at(eye, middle + [0, 0, 0.06], np.array([0.0, 0, 1])), self.config.camera
         )
+
+    def switch_sides(self) -> None:
+        """Move the robot (and the camera) to the other side of the source–target line."""
+        self._face(-self.side)
+
+    def _riser(self, vertices_W: np.ndarray, height: float) -> np.ndarray:
+        """A cylinder under the source's foot, narrower than it; returns points on its surface (N, 3)."""
+        foot = vertices_W[vertices_W[:, 2] < vertices_W[:, 2].min() + 0.003, :2]
+        centre = (foot.min(axis=0) + foot.max(axis=0)) / 2
+        radius = 0.6 * float(np.min(foot.max(axis=0) - foot.min(axis=0))) / 2
+        c = self.client
+        body = pb.createMultiBody(
+            0,
+            pb.createCollisionShape(pb.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=c),
+            pb.createVisualShape(
+                pb.GEOM_CYLINDER,
+                radius=radius,
+                length=height,
+                rgbaColor=[0.3, 0.3, 0.32, 1],
+                physicsClientId=c,
+            ),
+            basePosition=[*centre, height / 2],
+            physicsClientId=c,
+        )
+        pb.changeDynamics(body, -1, lateralFriction=self.config.table_friction, physicsClientId=c)
+        angles = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        ring = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        side = [np.c_[centre + radius * ring, np.full(len(ring), z)] for z in np.linspace(0, height, 8)]
+        top = [np.c_[centre + f * radius * ring, np.full(len(ring), height)] for f in (0.0, 0.5)]
+        return np.concatenate(side + top)
 
     def _box(self, half, position, rgba) -> int:
         c = self.client
