@@ -26,7 +26,7 @@ class Params:
     replay: bool = True  # the open-loop replay baseline
     noise_m: float = 0.002  # oracle pose noise
     noise_deg: float = 1.0
-    camera_hz: float = 15.0
+    camera_hz: float = 7.5
     max_steps: int = 25
     record: bool = True  # a Rerun recording per episode under eval/episodes/
     check: str = ""  # place | pour (default: from the demos' tilt)

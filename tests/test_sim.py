@@ -3,9 +3,12 @@ Panda placing the mug in PyBullet by replaying a demo and under a trained policy
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pybullet as pb
 import pytest
+import trimesh
 from policy_fixtures import synthetic_demos
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
@@ -159,15 +162,20 @@ def test_the_arm_says_which_paths_it_cannot_follow():
 
 @pytest.fixture(scope="module")
 def plate() -> TaskAssets:
-    return assets_of("plate-into-oven", synthetic_demos("plate-into-oven", 3, seed=2))
+    # A flat disc for the plate: its convex pieces take V-HACD no time, where the dished plate's take
+    # minutes, and it is as impossible to pinch off the table.
+    disc = trimesh.creation.cylinder(radius=0.1, height=0.006, sections=48)
+    disc.apply_translation([0.0, 0.0, 0.003])
+    assets = assets_of("plate-into-oven", synthetic_demos("plate-into-oven", 3, seed=2))
+    return dataclasses.replace(assets, source=disc)
 
 
-def test_a_plate_lying_flat_is_raised_on_a_riser_and_lifted_by_its_rim(plate, mug, mug_grasps):
+def test_a_plate_lying_flat_is_raised_on_a_riser_and_lifted_by_its_edge(plate, mug, mug_grasps):
     config = grasping.GraspConfig(samples=400)
     grasps = grasping.candidates(plate.source, config, symmetric_z=True)
     assert len(grasps) % config.symmetry_turns == 0
     flat = make_pose(t=[0.0, 0.0, -plate.source.bounds[0, 2]])
-    assert grasping.riser_height(grasps, flat, plate.source) > 0.05  # the hand reaches 6 cm below the rim
+    assert grasping.riser_height(grasps, flat, plate.source) > 0.05  # the hand reaches 6 cm below the edge
     assert grasping.riser_height(mug_grasps, flat, mug.source) == 0.0  # a mug is taken off the table
     # The demos' keyframes below the riser's top are not on the raised plate's path.
     path = plate.nearest_path(plate.starts[0], raised_m=0.1)

@@ -16,7 +16,7 @@ from spot_pipeline.geometry import pose_from_quat, pose_to_quat
 DENSITY_KG_M3 = 500.0  # a ceramic mug or a filled kettle, counted over its closed volume
 MASS_RANGE_KG = (0.05, 0.8)  # what a Panda carries comfortably
 VISUAL_FACES = 3000  # PyBullet's CPU renderer costs by the triangle
-COLLISION_FACES = 8000
+COLLISION_FACES = 3000
 ROBOT_VISUAL_FACES = 1500  # per link
 
 
@@ -59,6 +59,8 @@ def mesh_files(mesh: trimesh.Trimesh, folder: Path, pieces: bool) -> tuple[Path,
         _write_obj(_decimated(mesh, VISUAL_FACES), visual)
     if not pieces:
         return obj, visual, None
+    if mesh.is_convex:  # one piece already (PyBullet takes a moving mesh's convex hull); V-HACD takes minutes
+        return obj, visual, obj
     hulls = folder / f"{digest}.vhacd.obj"
     if not hulls.is_file():
         tmp = hulls.with_suffix(".tmp.obj")

@@ -47,7 +47,7 @@ class EvaluateConfig:
     baseline_perturbations: bool = False  # the point-tracking model under perturbations too
     noise_m: float = 0.002
     noise_deg: float = 1.0
-    camera_hz: float = 15.0
+    camera_hz: float = 7.5
     max_steps: int = 25
     record: bool = True  # a Rerun recording per episode
     weld: bool = False  # debugging only: the source welded to the hand, not held by friction

@@ -4,7 +4,8 @@ along the demonstrations, the target."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -128,6 +129,7 @@ class TargetSurface:
     points: np.ndarray  # (N, 3)
     tree: cKDTree
     floor: float  # the target's lowest z (the table, for a target standing upright)
+    shares: dict = field(default_factory=dict)  # (paths, grasp) → clear share: the same in every episode
 
     @classmethod
     def of(cls, target: trimesh.Trimesh) -> TargetSurface:
@@ -195,8 +197,12 @@ def choose(
     scored.sort(key=lambda s: -s[0])
     reach = np.linalg.norm([HAND_HALF[1], HAND_Z[0]])
     ranked = []
+    known = target.shares.setdefault(hashlib.sha1(np.concatenate(paths_X_TS).tobytes()).hexdigest(), {})
     for score, g in scored[:limit]:
-        clear = _clear_share(g, paths_X_TS, corners, target, reach, config)
+        key = (g.X_SE.tobytes(), g.width)
+        if key not in known:
+            known[key] = _clear_share(g, paths_X_TS, corners, target, reach, config)
+        clear = known[key]
         ranked.append((clear, score, g))
         if clear == 1.0 and (feasible is None or feasible(X_WS @ g.X_SE)):
             return Grasp(g.X_SE, g.width, score)

@@ -28,7 +28,10 @@ class PerceptionConfig:
     mode: str = ORACLE
     noise_m: float = 0.002  # oracle: σ of the position noise
     noise_deg: float = 1.0  # oracle: σ of the rotation noise
-    camera_hz: float = 15.0  # perception: frames per second rendered and tracked
+    # perception: frames per second rendered and tracked. The held source is predicted from the arm's
+    # kinematics and the target stands still, so a slow camera loses little (the mug: 6 of 10 episodes
+    # at 7.5 Hz, 5 of 10 at 15 Hz, in 2/3 of the time).
+    camera_hz: float = 7.5
 
 
 def _noisy(X: np.ndarray, rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> np.ndarray:
@@ -74,21 +77,28 @@ class Perception:
         if self.config.mode != PERCEPTION or self.ticks % self.every:
             return
         self.frame = frame = self.scene.camera.render(self.rng)
-        # The robot knows where its own arm is (its joints and model): its pixels are a known occluder,
-        # as another tracked object is in the track stage.
+        # The robot knows where its own arm is (its joints and model): its pixels are a known occluder.
         arm = frame.segmentation == self.scene.robot.body
-        occluder = np.where(arm, frame.depth, 0.0).astype(np.float32) if arm.any() else None
-        obs = Observation(frame.depth, frame.K, frame.rgb, occluder=occluder)
+        arm_depth = np.where(arm, frame.depth, 0.0).astype(np.float32)
         X_WE = self.scene.robot.X_WE()
-        for role, tracker in self.trackers.items():
-            held = role == "source" and self.X_ES is not None
-            if held:
-                # Held, it moves with the hand: the arm's own kinematics predict it better than its
-                # past velocity (refinement from there still sees a slip in the fingers), and a lost
-                # tracker holds that prediction, so out of sight the hand says where it is.
-                tracker.history = [X_WE @ self.X_ES]
+        if self.X_ES is not None:
+            # Held, the source moves with the hand: the arm's own kinematics predict it better than its
+            # past velocity (refinement from there still sees a slip in the fingers), and a lost tracker
+            # holds that prediction, so out of sight the hand says where it is.
+            self.trackers["source"].history = [X_WE @ self.X_ES]
+        size = (frame.depth.shape[1], frame.depth.shape[0])
+        source = self.trackers["source"]
+        # As in the track stage, each object knows what hides it: the target (first) the source where it
+        # is about to be, the source the target's fresh render.
+        X_CS = invert(frame.X_WC) @ source.history[-1]
+        hides = {"target": source.obj.render_in_image(frame.K, X_CS, size)}
+        for role in ("target", "source"):
+            tracker = self.trackers[role]
+            occluder = _nearest(arm_depth, hides[role])
+            obs = Observation(frame.depth, frame.K, frame.rgb, occluder=occluder if occluder.any() else None)
             step = tracker.step(obs, frame.X_WC)
-            if held and step.confidence >= tracker.config.recover:
+            hides["source"] = step.rendered if role == "target" else None
+            if role == "source" and self.X_ES is not None and step.confidence >= tracker.config.recover:
                 self.X_ES = invert(X_WE) @ step.X_WO
             self.estimates[role] = step.X_WO
 
@@ -112,3 +122,8 @@ class Perception:
             _noisy(self.scene.X_WS(), self.rng, c.noise_m, c.noise_deg),
             _noisy(self.scene.X_WT(), self.rng, c.noise_m, c.noise_deg),
         )
+
+
+def _nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per pixel the nearer of two depth maps (H, W), 0 meaning nothing there."""
+    return np.where((a == 0) | ((b > 0) & (b < a)), b, a).astype(np.float32)
