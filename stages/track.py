@@ -21,7 +21,7 @@ from spot_pipeline.geometry import invert, pose_from_quat, pose_to_quat
 from spot_pipeline.segment.detect import redetect
 from spot_pipeline.segment.match import ObjectTemplate
 from spot_pipeline.tracking.baselines import IcpTracker, PointTracker
-from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.model import Observation, TrackedObject, nearest_depth
 from spot_pipeline.tracking.register import RegisterConfig, register
 from spot_pipeline.tracking.tracker import LOST, REINIT, ObjectTracker, TrackConfig
 from spot_pipeline.tracking.tracks import POSE_COLUMNS
@@ -160,11 +160,7 @@ def _occluder(objects: dict, role: str, steps: dict, previous: dict, frame) -> n
         else:
             rendered = None
         if rendered is not None:
-            depth = (
-                rendered
-                if depth is None
-                else np.where((depth == 0) | ((rendered > 0) & (rendered < depth)), rendered, depth)
-            )
+            depth = rendered if depth is None else nearest_depth(depth, rendered)
     return depth
 
 

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from spot_pipeline.geometry import invert, make_pose
 from spot_pipeline.sim.camera import Frame
 from spot_pipeline.sim.scene import Scene
-from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.model import Observation, TrackedObject, nearest_depth
 from spot_pipeline.tracking.register import RegisterConfig, register
 from spot_pipeline.tracking.tracker import ObjectTracker, TrackConfig
 from spot_pipeline.trajectory.canonical import turn_upright
@@ -94,7 +94,7 @@ class Perception:
         hides = {"target": source.obj.render_in_image(frame.K, X_CS, size)}
         for role in ("target", "source"):
             tracker = self.trackers[role]
-            occluder = _nearest(arm_depth, hides[role])
+            occluder = nearest_depth(arm_depth, hides[role])
             obs = Observation(frame.depth, frame.K, frame.rgb, occluder=occluder if occluder.any() else None)
             step = tracker.step(obs, frame.X_WC)
             hides["source"] = step.rendered if role == "target" else None
@@ -122,8 +122,3 @@ class Perception:
             _noisy(self.scene.X_WS(), self.rng, c.noise_m, c.noise_deg),
             _noisy(self.scene.X_WT(), self.rng, c.noise_m, c.noise_deg),
         )
-
-
-def _nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per pixel the nearer of two depth maps (H, W), 0 meaning nothing there."""
-    return np.where((a == 0) | ((b > 0) & (b < a)), b, a).astype(np.float32)

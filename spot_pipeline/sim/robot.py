@@ -122,10 +122,9 @@ class Panda:
         return worst_m, worst_rad
 
     def _touches(self, body: int) -> bool:
-        return any(
-            pb.getClosestPoints(self.body, body, 0.0, linkIndexA=link, physicsClientId=self.client)
-            for link in range(len(ARM) + 1)
-        )
+        """Whether an arm link (the base and the hand aside) touches the body; one query for all links."""
+        points = pb.getClosestPoints(self.body, body, 0.0, physicsClientId=self.client)
+        return any(0 <= p[3] <= len(ARM) for p in points)
 
     def set_joints(self, joints: np.ndarray) -> None:
         """Put the arm at these joint angles at once (no physics)."""

@@ -64,6 +64,11 @@ def hidden_by(occluder_depth: np.ndarray, model_depth: np.ndarray) -> np.ndarray
     return (occluder_depth > 0) & (occluder_depth < model_depth - KNOWN_OCCLUSION_M)
 
 
+def nearest_depth(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per pixel the nearer of two rendered depth maps (H, W), 0 meaning nothing there."""
+    return np.where((a == 0) | ((b > 0) & (b < a)), b, a)
+
+
 class TrackedObject:
     """A mesh ready for render-and-compare: its renderer, centre, radius and surface samples."""
 
