@@ -23,7 +23,7 @@ from spot_pipeline.segment.match import ObjectTemplate
 from spot_pipeline.tracking.baselines import IcpTracker, PointTracker
 from spot_pipeline.tracking.model import Observation, TrackedObject, nearest_depth
 from spot_pipeline.tracking.register import RegisterConfig, register
-from spot_pipeline.tracking.tracker import LOST, REINIT, ObjectTracker, TrackConfig
+from spot_pipeline.tracking.tracker import LOST, REINIT, ObjectTracker, TrackConfig, for_role
 from spot_pipeline.tracking.tracks import POSE_COLUMNS
 
 NAME = "track"
@@ -179,9 +179,6 @@ def _check_units(obj: TrackedObject, frame, mask: np.ndarray, where: Path) -> No
         )
 
 
-FLAT = 0.15  # an object this much thinner than it is wide lies flat: its depth is what it lies on
-
-
 def _make_tracker(
     params: Params, obj: TrackedObject, X_WO: np.ndarray, register_config: RegisterConfig, role: str
 ):
@@ -190,14 +187,7 @@ def _make_tracker(
     if params.method == "point-tracking":
         return PointTracker(obj, X_WO)
     config = TrackConfig(lose=params.lose, recover=params.recover, register=register_config)
-    if role != "source":
-        # The hand carries the source. The target it is put on stays put when that hand hides it (a
-        # coaster under the mug being set down would otherwise leave with the hand); and where it is
-        # flat, its depth is the table's, so its colours must keep agreeing too (a coaster once slid
-        # 25 cm along the table at a depth confidence of 0.97).
-        extents = obj.mesh.bounding_box_oriented.extents
-        config.carry, config.hold_colours = None, bool(extents.min() < FLAT * extents.max())
-    return ObjectTracker(obj, X_WO, config)
+    return ObjectTracker(obj, X_WO, for_role(config, obj, role))
 
 
 def _take_back(rows: list[dict], role: str, count: int, X_WO: np.ndarray) -> None:

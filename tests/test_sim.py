@@ -20,9 +20,9 @@ from spot_pipeline.policy.data import Symmetry
 from spot_pipeline.sim import grasp as grasping
 from spot_pipeline.sim.assets import TaskAssets
 from spot_pipeline.sim.checks import PLACE, POUR, TaskCheck
-from spot_pipeline.sim.episode import Episode, EpisodeConfig, StaticPose
+from spot_pipeline.sim.episode import Episode, EpisodeConfig
 from spot_pipeline.sim.evaluate import REPLAY, SPOT, EvaluateConfig, Run, run_episode
-from spot_pipeline.sim.perception import Perception
+from spot_pipeline.sim.perception import Perception, StaticPose
 from spot_pipeline.sim.robot import Panda
 from spot_pipeline.sim.scene import Scene
 from spot_pipeline.synth.tasks import TASKS, task_objects

@@ -40,6 +40,12 @@ class TaskAssets:
         return np.stack([d.X_TS[0] for d in self.demos])
 
     @property
+    def up_S(self) -> np.ndarray:
+        """(3,) the world's up direction in the source frame, as the source stood at the demos' starts."""
+        up = (self.starts[:, :3, :3].transpose(0, 2, 1) @ self.up_T).mean(axis=0)
+        return up / np.linalg.norm(up)
+
+    @property
     def finals(self) -> np.ndarray:
         """(D, 4, 4) each demo's last source-in-target pose."""
         return np.stack([d.X_TS[-1] for d in self.demos])

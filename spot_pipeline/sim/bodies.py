@@ -6,6 +6,7 @@ import hashlib
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
 import pybullet as pb
@@ -33,16 +34,61 @@ def _write_obj(mesh: trimesh.Trimesh, path: Path) -> None:
     tmp.replace(path)
 
 
+def _vertex_colours(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """(V, 3) uint8 vertex colours, or None for a mesh without them."""
+    colours = getattr(mesh.visual, "vertex_colors", None)
+    if colours is None or len(colours) != len(mesh.vertices):
+        return None
+    return np.asarray(colours, np.uint8)[:, :3]
+
+
 def _decimated(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
-    """The mesh with at most `faces` triangles (open3d's quadric decimation), for the CPU renderer."""
+    """The mesh with at most `faces` triangles (open3d's quadric decimation, which carries the vertex
+    colours along), for the CPU renderer."""
     if len(mesh.faces) <= faces:
         return mesh
     o3d_mesh = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64)),
         o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
     )
+    colours = _vertex_colours(mesh)
+    if colours is not None:
+        o3d_mesh.vertex_colors = o3d.utility.Vector3dVector(colours / 255.0)
     simple = o3d_mesh.simplify_quadric_decimation(faces)
-    return trimesh.Trimesh(np.asarray(simple.vertices), np.asarray(simple.triangles), process=False)
+    out = trimesh.Trimesh(np.asarray(simple.vertices), np.asarray(simple.triangles), process=False)
+    if colours is not None:
+        out.visual.vertex_colors = np.rint(np.asarray(simple.vertex_colors) * 255).astype(np.uint8)
+    return out
+
+
+def _write_visual(mesh: trimesh.Trimesh, path: Path) -> None:
+    """The mesh as an OBJ for the camera. A coloured mesh gets a texture of one texel per face, its
+    vertices' mean colour, so the camera sees the colours the tracker renders (PyBullet draws an OBJ's
+    texture, but not its vertex colours)."""
+    colours = _vertex_colours(mesh)
+    if colours is None:
+        _write_obj(mesh, path)
+        return
+    faces = np.asarray(mesh.faces)
+    face_rgb = colours[faces].astype(np.float64).mean(axis=1)  # (F, 3)
+    side = int(np.ceil(np.sqrt(len(faces))))
+    texture = np.zeros((side * side, 3), np.uint8)
+    texture[: len(faces)] = np.rint(face_rgb)
+    texel = np.arange(len(faces))
+    uv = np.stack([(texel % side + 0.5) / side, 1.0 - (texel // side + 0.5) / side], axis=1)
+    stem = path.name.removesuffix(".obj")
+    png, mtl = path.with_name(f"{stem}.png"), path.with_name(f"{stem}.mtl")
+    tmp_png = png.with_suffix(".tmp.png")
+    cv2.imwrite(str(tmp_png), texture.reshape(side, side, 3)[..., ::-1])
+    tmp_png.replace(png)
+    mtl.write_text(f"newmtl skin\nKa 1 1 1\nKd 1 1 1\nmap_Kd {png.name}\n")
+    lines = [f"mtllib {mtl.name}", "usemtl skin"]
+    lines += [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in np.asarray(mesh.vertices)]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
+    lines += [f"f {a}/{t} {b}/{t} {c}/{t}" for (a, b, c), t in zip(faces + 1, texel + 1, strict=True)]
+    tmp = path.with_suffix(".tmp.obj")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
 
 
 def mesh_files(mesh: trimesh.Trimesh, folder: Path, pieces: bool) -> tuple[Path, Path, Path | None]:
@@ -51,12 +97,14 @@ def mesh_files(mesh: trimesh.Trimesh, folder: Path, pieces: bool) -> tuple[Path,
     each written once per mesh content into `folder`."""
     folder.mkdir(parents=True, exist_ok=True)
     digest = _mesh_digest(mesh)
-    obj, visual = folder / f"{digest}.obj", folder / f"{digest}.visual.obj"
+    colours = _vertex_colours(mesh)
+    textured = "" if colours is None else "." + hashlib.sha256(colours.tobytes()).hexdigest()[:8]
+    obj, visual = folder / f"{digest}.obj", folder / f"{digest}.visual{textured}.obj"
     if not obj.is_file():
         # Bullet tests a concave mesh triangle by triangle every step: 8000 keep a cavity's shape.
         _write_obj(_decimated(mesh, COLLISION_FACES), obj)
     if not visual.is_file():
-        _write_obj(_decimated(mesh, VISUAL_FACES), visual)
+        _write_visual(_decimated(mesh, VISUAL_FACES), visual)
     if not pieces:
         return obj, visual, None
     if mesh.is_convex:  # one piece already (PyBullet takes a moving mesh's convex hull); V-HACD takes minutes
@@ -107,10 +155,10 @@ def light_urdf(urdf: Path, folder: Path, visual_faces: int = ROBOT_VISUAL_FACES)
 
 def mean_colour(mesh: trimesh.Trimesh) -> list[float]:
     """The mesh's mean vertex colour as RGBA in [0, 1] (mid grey without colours)."""
-    colours = getattr(mesh.visual, "vertex_colors", None)
-    if colours is None or len(colours) != len(mesh.vertices):
+    colours = _vertex_colours(mesh)
+    if colours is None:
         return [0.6, 0.6, 0.6, 1.0]
-    rgb = np.asarray(colours, np.float64)[:, :3].mean(axis=0) / 255.0
+    rgb = colours.astype(np.float64).mean(axis=0) / 255.0
     return [*rgb.tolist(), 1.0]
 
 
@@ -137,8 +185,10 @@ def add_object(
         collision = pb.createCollisionShape(
             pb.GEOM_MESH, fileName=str(obj), flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client
         )
+    # A coloured mesh's texture carries its colours; a tint would multiply them.
+    colour = mean_colour(mesh) if _vertex_colours(mesh) is None else [1.0, 1.0, 1.0, 1.0]
     visual = pb.createVisualShape(
-        pb.GEOM_MESH, fileName=str(visual_obj), rgbaColor=mean_colour(mesh), physicsClientId=client
+        pb.GEOM_MESH, fileName=str(visual_obj), rgbaColor=colour, physicsClientId=client
     )
     q, t = pose_to_quat(X_WO)
     body = pb.createMultiBody(

@@ -9,15 +9,14 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
-from spot_pipeline.geometry import invert, make_pose, pose_to_quat, rotation_distance
+from spot_pipeline.geometry import invert, make_pose, pose_to_quat
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.sim import grasp as grasping
 from spot_pipeline.sim.bodies import set_body_pose
 from spot_pipeline.sim.checks import Outcome, TaskCheck
-from spot_pipeline.sim.perception import Perception, PerceptionConfig
+from spot_pipeline.sim.perception import Perception, PerceptionConfig, pose_error
 from spot_pipeline.sim.robot import GRASP_LINK
 from spot_pipeline.sim.scene import Scene
-from spot_pipeline.trajectory.canonical import average_pose
 
 POLICY, REPLAY = "policy", "replay"
 NONE, SLIP, MOVE_TARGET = "none", "slip", "move-target"
@@ -44,8 +43,6 @@ class EpisodeConfig:
     pregrasp_m: float = 0.08
     retreat_m: float = 0.1
     settle_s: float = 1.0
-    target_moved_m: float = 0.01  # a target observed this far from its average has moved: start afresh
-    target_moved_deg: float = 5.0
     weld: bool = False  # debugging only: weld the source to the hand instead of holding it by friction
     seed: int = 0
 
@@ -70,36 +67,6 @@ class EpisodeResult:
     note: str = ""
 
 
-def _pose_error(X_a: np.ndarray, X_b: np.ndarray, symmetric_z: bool = False) -> tuple[float, float]:
-    """(m, degrees) between two poses; for an object symmetric about its z axis, only that axis counts."""
-    if symmetric_z:
-        angle = np.arccos(np.clip(X_a[:3, 2] @ X_b[:3, 2], -1.0, 1.0))
-    else:
-        angle = rotation_distance(X_a[:3, :3], X_b[:3, :3])
-    return float(np.linalg.norm(X_a[:3, 3] - X_b[:3, 3])), float(np.degrees(angle))
-
-
-class StaticPose:
-    """A pose averaged over its observations since it last moved, as the canonicalize stage averages a
-    static target: the target frame's noise, which a lever arm multiplies, averages out, while a moved
-    target is followed at once."""
-
-    def __init__(self, moved_m: float, moved_deg: float) -> None:
-        self.moved_m, self.moved_deg = moved_m, moved_deg
-        self.seen: list[np.ndarray] = []
-        self.mean: np.ndarray | None = None
-
-    def update(self, X: np.ndarray) -> np.ndarray:
-        """Add an observation (4, 4); returns the average."""
-        if self.mean is not None:
-            m, deg = _pose_error(X, self.mean)
-            if m > self.moved_m or deg > self.moved_deg:
-                self.seen = []
-        self.seen.append(X)
-        self.mean = average_pose(np.stack(self.seen))
-        return self.mean
-
-
 class Episode:
     """Runs one episode in a scene; `controller` is a Policy or, for the replay baseline, None."""
 
@@ -114,7 +81,6 @@ class Episode:
         self.X_ES_grasped: np.ndarray | None = None  # true source-in-hand pose after closing, and at release
         self.X_ES_released: np.ndarray | None = None
         self.weld: int | None = None
-        self.target = StaticPose(config.target_moved_m, config.target_moved_deg)
 
     # --- the world advancing ---------------------------------------------------------------------
 
@@ -136,11 +102,10 @@ class Episode:
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
         """Believed (X_WS, X_WT), with the tracking error against the truth kept."""
         X_WS, X_WT = self.perception.poses()
-        X_WT = self.target.update(X_WT)
         symmetry = self.scene.assets.symmetry
         pairs = ((X_WS, self.scene.X_WS(), symmetry.source_z), (X_WT, self.scene.X_WT(), symmetry.target_z))
         for est, true, symmetric in pairs:
-            m, deg = _pose_error(est, true, symmetric)
+            m, deg = pose_error(est, true, symmetric)
             self.result.max_tracking_error_m = max(self.result.max_tracking_error_m, m)
             self.result.max_tracking_error_deg = max(self.result.max_tracking_error_deg, deg)
         return X_WS, X_WT
@@ -293,7 +258,7 @@ class Episode:
                     history.append(X_TS)
                 # The grasp as the tracker now sees it: a slip shows as a change of X_SE.
                 X_SE_seen = invert(X_WS) @ scene.robot.X_WE()
-                m, deg = _pose_error(X_SE_seen, X_SE)
+                m, deg = pose_error(X_SE_seen, X_SE)
                 if m > c.regrasp_m or deg > c.regrasp_deg:
                     X_SE = X_SE_seen
                 future, p_end = self.policy.predict(

@@ -8,17 +8,21 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from spot_pipeline.geometry import invert, make_pose
+from spot_pipeline.geometry import invert, make_pose, rotation_distance
 from spot_pipeline.sim.camera import Frame
 from spot_pipeline.sim.scene import Scene
 from spot_pipeline.tracking.model import Observation, TrackedObject, nearest_depth
-from spot_pipeline.tracking.register import RegisterConfig, register
-from spot_pipeline.tracking.tracker import ObjectTracker, TrackConfig
-from spot_pipeline.trajectory.canonical import turn_upright
+from spot_pipeline.tracking.register import RegisterConfig, register, standing_rotations, viewpoint_rotations
+from spot_pipeline.tracking.tracker import TRACKED, ObjectTracker, TrackConfig, for_role
+from spot_pipeline.trajectory.canonical import average_pose, turn_upright
 
 ORACLE, PERCEPTION = "oracle", "perception"
 WORLD_UP_Z = np.array([0.0, 0.0, 1.0])
 MODES = (ORACLE, PERCEPTION)
+STANDING_TURNS = 72  # 5° apart
+# A tracked pose is trusted to say where a still object is when this much of it is in view: a mug under
+# the pouring kettle, a quarter seen, slid 12 cm along the kettle at a confidence of 0.7–0.8.
+TRUSTED_VISIBLE = 0.5
 
 
 @dataclass
@@ -32,11 +36,46 @@ class PerceptionConfig:
     # kinematics and the target stands still, so a slow camera loses little (the mug: 6 of 10 episodes
     # at 7.5 Hz, 5 of 10 at 15 Hz, in 2/3 of the time).
     camera_hz: float = 7.5
+    target_moved_m: float = 0.01  # a target observed this far from its average has moved: start afresh
+    target_moved_deg: float = 5.0
 
 
 def _noisy(X: np.ndarray, rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> np.ndarray:
     turn = Rotation.from_rotvec(rng.normal(0, np.radians(sigma_deg), 3)).as_matrix()
     return make_pose(turn @ X[:3, :3], X[:3, 3] + rng.normal(0, sigma_m, 3))
+
+
+def pose_error(X_a: np.ndarray, X_b: np.ndarray, symmetric_z: bool = False) -> tuple[float, float]:
+    """(m, degrees) between two poses; for an object symmetric about its z axis, only that axis counts."""
+    if symmetric_z:
+        angle = np.arccos(np.clip(X_a[:3, 2] @ X_b[:3, 2], -1.0, 1.0))
+    else:
+        angle = rotation_distance(X_a[:3, :3], X_b[:3, :3])
+    return float(np.linalg.norm(X_a[:3, 3] - X_b[:3, 3])), float(np.degrees(angle))
+
+
+class StaticPose:
+    """A pose averaged over its observations since it last moved, as the canonicalize stage averages a
+    static target: the target frame's noise, which a lever arm multiplies, averages out, while a moved
+    target is followed at once."""
+
+    def __init__(self, moved_m: float, moved_deg: float) -> None:
+        self.moved_m, self.moved_deg = moved_m, moved_deg
+        self.seen: list[np.ndarray] = []
+        self.mean: np.ndarray | None = None
+
+    def update(self, X: np.ndarray, trusted: bool = True) -> np.ndarray:
+        """Add an observation (4, 4); returns the average. An untrusted one (the object mostly hidden,
+        where a refinement may slide) neither moves nor restarts it."""
+        if self.mean is not None and not trusted:
+            return self.mean
+        if self.mean is not None:
+            m, deg = pose_error(X, self.mean)
+            if m > self.moved_m or deg > self.moved_deg:
+                self.seen = []
+        self.seen.append(X)
+        self.mean = average_pose(np.stack(self.seen))
+        return self.mean
 
 
 class Perception:
@@ -49,6 +88,7 @@ class Perception:
         self.frame: Frame | None = None
         self.trackers: dict[str, ObjectTracker] = {}
         self.X_ES: np.ndarray | None = None  # the held source in the gripper frame, as last tracked
+        self.target = StaticPose(config.target_moved_m, config.target_moved_deg)  # the target believed
         if config.mode == PERCEPTION:
             self._register()
 
@@ -62,14 +102,25 @@ class Perception:
             "target": (scene.target, scene.assets.target),
         }
         config = RegisterConfig(subdivisions=1, in_plane=12, cells=32, refine_best=8)
+        grid = viewpoint_rotations(config.subdivisions, config.in_plane)
+        ups = {"source": scene.assets.up_S, "target": scene.assets.up_T}
         for role, (body, mesh) in bodies.items():
             symmetric = scene.assets.symmetry.source_z if role == "source" else scene.assets.symmetry.target_z
             obj = TrackedObject(role, mesh, symmetric_z=symmetric)
             mask = frame.segmentation == body
-            found = register(Observation(frame.depth, frame.K, frame.rgb, mask), obj, config)
+            # The objects stand on the table as they stood in the demos, and the robot knows where up is:
+            # the standing poses at fine turns join the grid (a kettle's spout is a small part of its
+            # view, and the grid's nearest turn may lie 25° from it).
+            standing = standing_rotations(frame.X_WC[:3, :3].T, ups[role], WORLD_UP_Z, STANDING_TURNS)
+            rotations = np.concatenate([grid, standing])
+            found = register(
+                Observation(frame.depth, frame.K, frame.rgb, mask), obj, config, rotations=rotations
+            )
             X_WO = frame.X_WC @ found.X_CO if found is not None else getattr(scene, f"X_W{role[0].upper()}")()
-            self.trackers[role] = ObjectTracker(obj, X_WO, TrackConfig(register=config))
+            self.trackers[role] = ObjectTracker(obj, X_WO, for_role(TrackConfig(register=config), obj, role))
         self.estimates = {role: t.history[-1] for role, t in self.trackers.items()}
+        self.confidences: dict[str, float] = {}  # the latest step's, per role (none before the first)
+        self.target.update(self._upright(self.estimates["target"]))
 
     def tick(self) -> None:
         """After a physics step: render and track when a camera frame is due."""
@@ -101,6 +152,24 @@ class Perception:
             if role == "source" and self.X_ES is not None and step.confidence >= tracker.config.recover:
                 self.X_ES = invert(X_WE) @ step.X_WO
             self.estimates[role] = step.X_WO
+            self.confidences[role] = step.confidence
+        believed = self.target.update(self._upright(self.estimates["target"]), self.trusted("target"))
+        if not self.trusted("target"):
+            # Mostly hidden, the target's refinement may slide along what hides it: the next frame starts
+            # from where the target is believed to stand, not from where it slid.
+            self.trackers["target"].history = [believed]
+
+    def trusted(self, role: str) -> bool:
+        """Whether the latest estimate of an object was tracked with most of it in view (always, for the
+        oracle)."""
+        if self.config.mode != PERCEPTION:
+            return True
+        tracker = self.trackers[role]
+        return (
+            tracker.status == TRACKED
+            and self.confidences.get(role, 1.0) >= tracker.config.recover
+            and tracker.reported_visible >= TRUSTED_VISIBLE
+        )
 
     def grasped(self, held: bool) -> None:
         """The gripper closed on the source (or let it go): from now its pose predicts the source's."""
@@ -110,15 +179,16 @@ class Perception:
             self.X_ES = None
 
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """(X_WS, X_WT) as the robot believes them now."""
+        """(X_WS, X_WT) as the robot believes them now: the target averaged since it last moved."""
         if self.config.mode == PERCEPTION:
-            # A flat target fits its depth upside down as well as upright; gravity says which it is, as in
-            # the canonicalize stage.
-            bounds = self.scene.assets.target.bounds
-            X_WT, _ = turn_upright(self.estimates["target"][None], (bounds[0, 2], bounds[1, 2]), WORLD_UP_Z)
-            return self.estimates["source"], X_WT[0]
+            return self.estimates["source"], self.target.mean
         c = self.config
-        return (
-            _noisy(self.scene.X_WS(), self.rng, c.noise_m, c.noise_deg),
-            _noisy(self.scene.X_WT(), self.rng, c.noise_m, c.noise_deg),
-        )
+        X_WS = _noisy(self.scene.X_WS(), self.rng, c.noise_m, c.noise_deg)
+        return X_WS, self.target.update(_noisy(self.scene.X_WT(), self.rng, c.noise_m, c.noise_deg))
+
+    def _upright(self, X_WT: np.ndarray) -> np.ndarray:
+        """A flat target fits its depth upside down as well as upright; gravity says which it is, as in
+        the canonicalize stage."""
+        bounds = self.scene.assets.target.bounds
+        X, _ = turn_upright(X_WT[None], (bounds[0, 2], bounds[1, 2]), WORLD_UP_Z)
+        return X[0]

@@ -66,6 +66,17 @@ def viewpoint_rotations(subdivisions: int, in_plane: int) -> np.ndarray:
     return out
 
 
+def standing_rotations(R_CW: np.ndarray, up_O: np.ndarray, up_W: np.ndarray, turns: int) -> np.ndarray:
+    """Rotations R_CO (turns, 3, 3) of an object standing with its up_O along the world's up_W, at
+    evenly spaced turns about that axis: where gravity and the object's resting side are known, the
+    hypotheses a coarse sphere grid samples 25° apart, every few degrees."""
+    R_WO_up, _ = Rotation.align_vectors([up_W], [up_O])
+    spins = Rotation.from_rotvec(np.outer(np.arange(turns) * 2 * np.pi / turns, up_W / np.linalg.norm(up_W)))
+    out = R_CW @ (spins * R_WO_up).as_matrix()
+    out.setflags(write=False)
+    return out
+
+
 def _place(obj: TrackedObject, R_CO: np.ndarray, centre_C: np.ndarray) -> np.ndarray:
     """Poses (N, 4, 4) with the object's box centre at centre_C."""
     X = np.tile(np.eye(4), (len(R_CO), 1, 1))

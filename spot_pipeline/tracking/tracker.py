@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -60,6 +61,20 @@ class TrackConfig:
     redetect: RegisterConfig = field(
         default_factory=lambda: RegisterConfig(subdivisions=1, in_plane=8, cells=32, refine_best=3)
     )
+
+
+FLAT = 0.15  # an object this much thinner than it is wide lies flat: its depth is what it lies on
+
+
+def for_role(config: TrackConfig, obj: TrackedObject, role: str) -> TrackConfig:
+    """The config for an object of a role: the hand carries the source. The target it is put on stays
+    put when that hand hides it (a coaster under the mug being set down, a mug under the pouring kettle,
+    would otherwise leave with the hand); and where it is flat, its depth is the table's, so its colours
+    must keep agreeing too (a coaster once slid 25 cm along the table at a depth confidence of 0.97)."""
+    if role == "source":
+        return config
+    extents = obj.mesh.bounding_box_oriented.extents
+    return dataclasses.replace(config, carry=None, hold_colours=bool(extents.min() < FLAT * extents.max()))
 
 
 @dataclass
