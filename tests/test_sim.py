@@ -19,6 +19,7 @@ from spot_pipeline.geometry import invert, make_pose, transform_points
 from spot_pipeline.policy.data import Symmetry
 from spot_pipeline.sim import grasp as grasping
 from spot_pipeline.sim.assets import TaskAssets
+from spot_pipeline.sim.bodies import add_object
 from spot_pipeline.sim.checks import PLACE, POUR, TaskCheck
 from spot_pipeline.sim.episode import Episode, EpisodeConfig
 from spot_pipeline.sim.evaluate import REPLAY, SPOT, EvaluateConfig, Run, run_episode
@@ -134,8 +135,33 @@ def test_a_static_target_is_averaged_and_a_moved_one_followed_at_once():
 
     errors = [np.linalg.norm(target.update(noisy(X_true))[:3, 3] - X_true[:3, 3]) for _ in range(30)]
     assert errors[-1] < 0.0015 and errors[-1] < np.median(errors[:3])  # the noise averages out
+    before = target.mean.copy()
+    slid = make_pose(t=[0.42, 0.1, 0.0])  # a mostly hidden target's estimate sliding off
+    np.testing.assert_array_equal(target.update(noisy(slid), trusted=False), before)
     moved = make_pose(t=[0.33, 0.1, 0.0])
     assert np.linalg.norm(target.update(noisy(moved))[:3, 3] - moved[:3, 3]) < 0.008  # no lag
+
+
+def test_the_camera_sees_the_meshes_colours(tmp_path):
+    red, blue = trimesh.creation.box((0.08, 0.08, 0.08)), trimesh.creation.box((0.08, 0.08, 0.08))
+    red.visual.vertex_colors, blue.visual.vertex_colors = [200, 30, 30, 255], [30, 40, 210, 255]
+    blue.apply_translation([0.08, 0, 0])
+    mesh = trimesh.util.concatenate([red, blue])
+    client = pb.connect(pb.DIRECT)
+    try:
+        body = add_object(client, mesh, make_pose(t=[0, 0, 0.04]), tmp_path, dynamic=False)
+        view = pb.computeViewMatrix([0.04, -0.35, 0.3], [0.04, 0, 0.04], [0, 0, 1], physicsClientId=client)
+        projection = pb.computeProjectionMatrixFOV(45, 1, 0.01, 3, physicsClientId=client)
+        _, _, rgba, _, seg = pb.getCameraImage(
+            96, 96, view, projection, renderer=pb.ER_TINY_RENDERER, physicsClientId=client
+        )
+    finally:
+        pb.disconnect(client)
+    rgb = np.asarray(rgba, np.uint8).reshape(96, 96, 4)[..., :3].astype(float)
+    seen = rgb[np.asarray(seg).reshape(96, 96) == body]
+    hue = seen / seen.sum(axis=1, keepdims=True)  # shading divided out
+    reddish, bluish = hue[:, 0] > 0.6, hue[:, 2] > 0.6
+    assert reddish.mean() > 0.3 and bluish.mean() > 0.3 and (reddish | bluish).mean() > 0.95
 
 
 def test_the_arm_says_which_paths_it_cannot_follow():

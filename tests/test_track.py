@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from spot_pipeline import runner
 from spot_pipeline.capture import Capture
@@ -20,7 +21,7 @@ from spot_pipeline.render import MeshRenderer, crop_intrinsics, square_box
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import refine
-from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register
+from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register, standing_rotations
 from spot_pipeline.tracking.score import confidence
 from spot_pipeline.tracking.tracker import ObjectTracker, TrackConfig
 from stages.track import POSE_COLUMNS, load_masks
@@ -358,3 +359,13 @@ def test_a_flat_object_is_not_kept_where_the_image_has_other_colours():
     step = tracker.step(obs, X_WC)
     if step.status != "lost":  # found again by the search: then where it truly is
         assert np.linalg.norm(step.X_WO[:3, 3]) < 0.005, step.X_WO[:3, 3]
+
+
+def test_standing_rotations_keep_the_object_up_at_every_turn():
+    X_WC = make_pose(Rotation.from_euler("xyz", [-2.3, 0.1, 0.7]).as_matrix(), [0.2, -0.4, 0.5])
+    up_O = np.array([0.1, 0.0, 1.0]) / np.linalg.norm([0.1, 0.0, 1.0])
+    R_CO = standing_rotations(X_WC[:3, :3].T, up_O, np.array([0.0, 0.0, 1.0]), 36)
+    R_WO = X_WC[:3, :3] @ R_CO  # (36, 3, 3)
+    np.testing.assert_allclose(R_WO @ up_O, np.tile([0.0, 0.0, 1.0], (36, 1)), atol=1e-9)
+    turns = Rotation.from_matrix(R_WO[1:] @ R_WO[0].T).magnitude()
+    np.testing.assert_allclose(np.sort(np.minimum(turns, 2 * np.pi - turns))[[0, -1]], [np.pi / 18, np.pi])
