@@ -160,8 +160,8 @@ class Perception:
             self.trackers["target"].history = [believed]
 
     def trusted(self, role: str) -> bool:
-        """Whether the latest estimate of an object was tracked with most of it in view (always, for the
-        oracle)."""
+        """Whether the latest estimate of an object was tracked with at least half of it in view (always,
+        for the oracle)."""
         if self.config.mode != PERCEPTION:
             return True
         tracker = self.trackers[role]
