@@ -41,6 +41,9 @@ class GraspConfig:
     riser_margin_m: float = 0.01  # and this much more, for the error of the observed pose
 
 
+OBSTACLE_CHUNK = 512  # grasps whose hand is tested against an obstacle's points at once
+
+
 @dataclass
 class Grasp:
     """A gripper pose in the source frame and the opening it closes on."""
@@ -50,17 +53,19 @@ class Grasp:
     score: float = 0.0
 
 
-def _gripper_hits(points_E: np.ndarray, half_width: float, clearance: float, open_fingers: bool) -> bool:
-    """Whether any of the points (N, 3), in the grasp frame, lies inside the hand or a finger."""
-    x, y, z = points_E[:, 0], np.abs(points_E[:, 1]), points_E[:, 2]
+def _gripper_hits(points_E: np.ndarray, half_width, clearance: float, open_fingers: bool):
+    """Whether any of the points (M, 3), in the grasp frame, lies inside the hand or a finger; for a batch
+    of grasps, points (G, M, 3) and half widths (G,) give (G,) bools."""
+    x, y, z = points_E[..., 0], np.abs(points_E[..., 1]), points_E[..., 2]
     hand = (np.abs(x) < HAND_HALF[0] + clearance) & (y < HAND_HALF[1] + clearance)
     hand &= (z > HAND_Z[0] - clearance) & (z < HAND_Z[1] + clearance)
     # Open fingers sweep everything between the opening and the held surfaces as they close.
-    inner = half_width + clearance
+    inner = np.asarray(half_width)[..., None] + clearance
     outer = (OPEN_HALF_WIDTH if open_fingers else inner) + FINGER_THICKNESS + clearance
     finger = (np.abs(x) < FINGER_HALF_X + clearance) & (z > FINGER_Z[0]) & (z < FINGER_Z[1] + clearance)
     finger &= (y > inner) & (y < outer)
-    return bool((hand | finger).any())
+    hits = (hand | finger).any(axis=-1)
+    return bool(hits) if hits.ndim == 0 else hits
 
 
 def gripper_corners(half_width: float = OPEN_HALF_WIDTH) -> np.ndarray:
@@ -180,21 +185,25 @@ def choose(
     centre_S = source.center_mass if source.is_watertight else source.bounds.mean(axis=0)
     size = float(np.linalg.norm(source.extents))
     corners = gripper_corners()
-    scored = []
-    for g in grasps:
-        X_WE = X_WS @ g.X_SE
-        if transform_points(X_WE, corners)[:, 2].min() < table_z + config.table_clearance_m:
-            continue
-        if obstacle_W is not None and _gripper_hits(
-            transform_points(invert(X_WE), obstacle_W), g.width / 2, config.clearance_m, open_fingers=True
-        ):
-            continue
-        top_down = float(X_WE[:3, 2] @ down)
-        lever = float(np.linalg.norm((g.X_SE[:3, 3] - centre_S)[:2])) / size
-        # Thin walls pinch badly: the finger pads meet them along a line and the object pivots.
-        grip = min(g.width, 0.02) / 0.02
-        scored.append((2.0 * top_down - lever + 1.5 * grip, g))
-    scored.sort(key=lambda s: -s[0])
+    X_SE = np.stack([g.X_SE for g in grasps])  # (G, 4, 4)
+    widths = np.array([g.width for g in grasps])
+    X_WE = X_WS @ X_SE
+    corners_W = corners @ X_WE[:, :3, :3].transpose(0, 2, 1) + X_WE[:, None, :3, 3]  # (G, 16, 3)
+    keep = corners_W[..., 2].min(axis=1) >= table_z + config.table_clearance_m
+    if obstacle_W is not None:
+        X_EW = invert(X_WE)
+        for start in range(0, len(grasps), OBSTACLE_CHUNK):  # (chunk, points, 3) at a time
+            part = slice(start, start + OBSTACLE_CHUNK)
+            ahead = np.flatnonzero(keep[part]) + start
+            points_E = obstacle_W @ X_EW[ahead, :3, :3].transpose(0, 2, 1) + X_EW[ahead, None, :3, 3]
+            keep[ahead] &= ~_gripper_hits(points_E, widths[ahead] / 2, config.clearance_m, open_fingers=True)
+    top_down = X_WE[:, :3, 2] @ down
+    lever = np.linalg.norm((X_SE[:, :3, 3] - centre_S)[:, :2], axis=1) / size
+    # Thin walls pinch badly: the finger pads meet them along a line and the object pivots.
+    grip = np.minimum(widths, 0.02) / 0.02
+    score = 2.0 * top_down - lever + 1.5 * grip
+    kept = np.flatnonzero(keep)
+    scored = [(float(score[i]), grasps[i]) for i in kept[np.argsort(-score[kept], kind="stable")]]
     reach = np.linalg.norm([HAND_HALF[1], HAND_Z[0]])
     ranked = []
     known = target.shares.setdefault(hashlib.sha1(np.concatenate(paths_X_TS).tobytes()).hexdigest(), {})
