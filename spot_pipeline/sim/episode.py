@@ -113,9 +113,11 @@ class Episode:
     # --- phases ----------------------------------------------------------------------------------
 
     def _choose(
-        self, X_WS: np.ndarray, X_WT: np.ndarray, grasps: list[grasping.Grasp]
+        self, X_WS: np.ndarray, X_WT: np.ndarray, grasps: list[grasping.Grasp], carry: bool = True
     ) -> grasping.Grasp | None:
-        """The grasp for the source at X_WS and the target at X_WT, or None where the arm reaches none."""
+        """The grasp for the source at X_WS and the target at X_WT, or None where the arm reaches none.
+        Without `carry`, the first the arm can pick up with, not one it can also carry along the demo:
+        there is one of those exactly where there is any."""
         scene, robot = self.scene, self.scene.robot
         path_X_TS = scene.assets.nearest_path(invert(X_WT) @ X_WS, scene.riser_m)
 
@@ -129,7 +131,7 @@ class Episode:
 
         # A grasp the arm can carry through the demonstrated motion (a kettle's pour asks the wrist to turn
         # far), or, where none can, one it can at least pick up with.
-        for along_path in (True, False):
+        for along_path in (True, False) if carry else (False,):
             chosen = grasping.choose(
                 grasps,
                 X_WS,
@@ -226,7 +228,7 @@ class Episode:
         scene.settle(0.3)
         # The robot is set up on the side of the table from which it can reach a grasp, as a person would
         # place it; the episode then chooses its grasp from what it observes.
-        if self._choose(scene.X_WS(), scene.X_WT(), grasps) is None:
+        if self._choose(scene.X_WS(), scene.X_WT(), grasps, carry=False) is None:
             scene.switch_sides()
         self.perception = Perception(scene, c.perception, self.rng)
         start_X_TS = scene.X_TS()
