@@ -89,6 +89,7 @@ class Perception:
         self.trackers: dict[str, ObjectTracker] = {}
         self.X_ES: np.ndarray | None = None  # the held source in the gripper frame, as last tracked
         self.target = StaticPose(config.target_moved_m, config.target_moved_deg)  # the target believed
+        self.last: tuple[np.ndarray, np.ndarray] | None = None  # what `poses` last answered
         if config.mode == PERCEPTION:
             self._register()
 
@@ -181,10 +182,14 @@ class Perception:
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         """(X_WS, X_WT) as the robot believes them now: the target averaged since it last moved."""
         if self.config.mode == PERCEPTION:
-            return self.estimates["source"], self.target.mean
-        c = self.config
-        X_WS = _noisy(self.scene.X_WS(), self.rng, c.noise_m, c.noise_deg)
-        return X_WS, self.target.update(_noisy(self.scene.X_WT(), self.rng, c.noise_m, c.noise_deg))
+            self.last = self.estimates["source"], self.target.mean
+        else:
+            # Each call is an observation: it draws noise and joins the target's average (a recording
+            # reads `last` instead, or it would change the episode it records).
+            c = self.config
+            X_WS = _noisy(self.scene.X_WS(), self.rng, c.noise_m, c.noise_deg)
+            self.last = X_WS, self.target.update(_noisy(self.scene.X_WT(), self.rng, c.noise_m, c.noise_deg))
+        return self.last
 
     def _upright(self, X_WT: np.ndarray) -> np.ndarray:
         """A flat target fits its depth upside down as well as upright; gravity says which it is, as in

@@ -40,8 +40,8 @@ class EpisodeRecorder:
         viz.log_trajectory(rec, "world/robot/arm", np.array([base, *[s[4] for s in links]]), static=False)
         viz.log_pose(rec, "world/robot/gripper", scene.robot.X_WE())
         perception = getattr(episode, "perception", None)
-        if perception is not None:
-            X_WS, X_WT = perception.poses()
+        if perception is not None and perception.last is not None:
+            X_WS, X_WT = perception.last
             viz.log_points(rec, "world/source/estimated", X_WS[None, :3, 3], radius=0.006)
             viz.log_points(rec, "world/target/estimated", X_WT[None, :3, 3], radius=0.006)
             error = np.linalg.norm(X_WS[:3, 3] - scene.X_WS()[:3, 3])
