@@ -143,6 +143,12 @@ class TargetSurface:
         return cls(points, cKDTree(points), float(target.bounds[0, 2]))
 
 
+def _lowest_z(X_WS: np.ndarray, X_SE: np.ndarray) -> np.ndarray:
+    """(G,) the world height of the open gripper's lowest corner at each grasp X_SE (G, 4, 4)."""
+    X_WE = X_WS @ X_SE
+    return (gripper_corners() @ X_WE[:, :3, :3].transpose(0, 2, 1) + X_WE[:, None, :3, 3])[..., 2].min(axis=1)
+
+
 def riser_height(
     grasps: list[Grasp], X_WS: np.ndarray, source: trimesh.Trimesh, config: GraspConfig | None = None
 ) -> float:
@@ -153,8 +159,7 @@ def riser_height(
     if not grasps:
         return 0.0
     bottom = transform_points(X_WS, source.vertices)[:, 2].min()
-    corners = gripper_corners()
-    lowest = np.array([transform_points(X_WS @ g.X_SE, corners)[:, 2].min() for g in grasps]) - bottom
+    lowest = _lowest_z(X_WS, np.stack([g.X_SE for g in grasps])) - bottom
     needed = np.sort(config.table_clearance_m - lowest)
     if np.sum(needed <= 0) >= min(config.table_grasps, len(grasps)):
         return 0.0
@@ -188,8 +193,7 @@ def choose(
     X_SE = np.stack([g.X_SE for g in grasps])  # (G, 4, 4)
     widths = np.array([g.width for g in grasps])
     X_WE = X_WS @ X_SE
-    corners_W = corners @ X_WE[:, :3, :3].transpose(0, 2, 1) + X_WE[:, None, :3, 3]  # (G, 16, 3)
-    keep = corners_W[..., 2].min(axis=1) >= table_z + config.table_clearance_m
+    keep = _lowest_z(X_WS, X_SE) >= table_z + config.table_clearance_m
     if obstacle_W is not None:
         X_EW = invert(X_WE)
         for start in range(0, len(grasps), OBSTACLE_CHUNK):  # (chunk, points, 3) at a time

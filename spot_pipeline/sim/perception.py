@@ -154,8 +154,9 @@ class Perception:
                 self.X_ES = invert(X_WE) @ step.X_WO
             self.estimates[role] = step.X_WO
             self.confidences[role] = step.confidence
-        believed = self.target.update(self._upright(self.estimates["target"]), self.trusted("target"))
-        if not self.trusted("target"):
+        trusted = self.trusted("target")
+        believed = self.target.update(self._upright(self.estimates["target"]), trusted)
+        if not trusted:
             # Mostly hidden, the target's refinement may slide along what hides it: the next frame starts
             # from where the target is believed to stand, not from where it slid.
             self.trackers["target"].history = [believed]
