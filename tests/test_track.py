@@ -19,6 +19,7 @@ from spot_pipeline.geometry import make_pose, pose_from_quat
 from spot_pipeline.metrics import add, add_s, auc, mask_iou
 from spot_pipeline.render import MeshRenderer, crop_intrinsics, square_box
 from spot_pipeline.synth.generate import SynthConfig, generate
+from spot_pipeline.tracking.carry import let_go_index
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register, standing_rotations
@@ -279,6 +280,68 @@ def test_a_hidden_object_follows_the_hand_that_holds_it():
     assert carried[hidden[: len(push)].nonzero()[0]].all()
     assert error[: len(push)].max() < 0.015  # followed while pushed in
     assert error[len(push) :].max() < 0.015  # and left where it was let go
+
+
+def test_a_hidden_object_lowered_before_the_hand_leaves_stays_lowered():
+    """A box pushed behind a wall, then lowered 1.5 cm and drawn back a little before the hand lets go and
+    goes back: the box is left lowered, where the hand let go, not where it was farthest."""
+    obj = TrackedObject("box", trimesh.creation.box((0.08, 0.08, 0.08)))
+    wall = TrackedObject("wall", trimesh.creation.box((0.4, 0.4, 0.01)))
+    hand = TrackedObject("hand", trimesh.creation.box((0.03, 0.05, 0.03)))
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    size = (160, 120)
+    X_C_wall = make_pose(t=[0.22, 0.0, 0.62])
+    wall_depth = wall.render_in_image(K, X_C_wall, size)
+    backdrop = np.full(size[::-1], 0.9, np.float32)
+    push = np.linspace(-0.12, 0.08, 25)
+    # Lowered (+y is down in the image) and drawn back 4 mm: its farthest from the start is before that.
+    box_x = np.r_[push, np.linspace(0.08, 0.076, 8), np.full(10, 0.076)]
+    box_y = np.r_[np.zeros(25), np.linspace(0.0, 0.015, 8), np.full(10, 0.015)]
+    leave = 0.076 - 0.012 * np.arange(1, 9)
+    hand_x, hand_y = np.r_[box_x, leave] - 0.05, np.r_[box_y, np.full(8, 0.015)]
+    box_x, box_y = np.r_[box_x, np.full(8, 0.076)], np.r_[box_y, np.full(8, 0.015)]
+    tracker = ObjectTracker(obj, make_pose(t=[box_x[0], 0.0, 0.7]))
+    steps = []
+    for bx, by, hx, hy in zip(box_x, box_y, hand_x, hand_y, strict=True):
+        layers = [
+            obj.render_in_image(K, make_pose(t=[bx, by, 0.7]), size),
+            hand.render_in_image(K, make_pose(t=[hx, hy, 0.58]), size),
+            wall_depth,
+            backdrop,
+        ]
+        stack = np.where(np.stack(layers) > 0, np.stack(layers), np.inf).min(axis=0)
+        depth = np.where(np.isfinite(stack), stack, 0.0).astype(np.float32)
+        steps.append(tracker.step(Observation(depth, K, occluder=wall_depth), np.eye(4)))
+    # The tracker takes back the frames of the hand leaving (TrackStep.retract), as the track stage does.
+    X = [s.X_WO for s in steps]
+    for i, s in enumerate(steps):
+        if s.retract:
+            count, X_WO = s.retract
+            X[i - count : i] = [X_WO] * count
+    position = np.array([x[:3, 3] for x in X])
+    truth = np.stack([box_x, box_y], axis=1)
+    assert np.abs(position[-8:, 0] - truth[-8:, 0]).max() < 0.015  # the push lags, as while carried in
+    assert np.abs(position[-8:, 1] - truth[-8:, 1]).max() < 0.005, position[-8:]  # and the lowering is kept
+
+
+def test_the_hand_lets_go_where_it_rested_last():
+    """Reach 10 cm in, lower 8 mm across, rest with 2 mm of jitter, then head back and up: the let-go
+    is in the rest, after the lowering."""
+    rng = np.random.default_rng(0)
+    reach = np.c_[-np.linspace(0, 0.1, 20), np.zeros(20), np.zeros(20)]
+    lower = np.c_[np.full(10, -0.1), -np.linspace(0, 0.008, 10), np.zeros(10)]
+    rest = np.c_[np.full(8, -0.1), np.full(8, -0.008), np.zeros(8)] + rng.normal(0, 0.002, (8, 3))
+    leave = np.c_[
+        -0.1 + np.array([0.001, 0.004, 0.009, 0.015]),
+        -0.008 + np.array([0.0, 0.002, 0.004, 0.007]),
+        np.zeros(4),
+    ]
+    grips = np.r_[reach, lower, rest, leave]
+    reached = np.linalg.norm(grips - grips[0], axis=1)
+    since = np.arange(len(grips)) >= int(np.argmax(reached[: -len(leave)]))
+    index = let_go_index(grips, since, 0.01)
+    # The leave's first few millimetres are as small as the jitter: they may count as held.
+    assert 30 <= index <= 39 and np.linalg.norm(grips[index] - rest.mean(axis=0)) < 0.005, index
 
 
 def test_a_hand_beside_a_pot_does_not_turn_it_about_its_axis():

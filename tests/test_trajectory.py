@@ -15,6 +15,7 @@ from spot_pipeline.trajectory.keyframes import KeyframeConfig, end_state, keyfra
 from spot_pipeline.trajectory.segments import find_segments
 
 FPS = 30.0
+UP = np.array([0.0, 0.0, 1.0])  # the synthetic table frame's up
 
 
 def _path(positions: np.ndarray, angles: np.ndarray | None = None) -> np.ndarray:
@@ -80,20 +81,18 @@ def test_a_still_target_whose_estimate_wavers_at_the_end_keeps_its_pose():
     assert not moving.any() and np.linalg.norm(used[:, :3, 3], axis=1).max() < 0.002
 
 
-def test_a_carried_run_keeps_the_turn_last_seen_and_stays_where_the_hand_let_go():
-    """Frames 0–19 seen, 20–24 vanishing (the estimate tilting), 25–59 carried 10 cm in, then the grip
-    jitters at the end and heads back 4 cm: the run holds the turn seen and stops where it arrived."""
-    x = np.r_[
-        np.linspace(0, 0.05, 25), np.linspace(0.05, 0.15, 20), np.full(6, 0.15), 0.15 - np.arange(9) * 0.005
-    ]
-    x[45:51] += [0.002, -0.001, 0.003, 0.0, 0.001, -0.002]
+def test_a_carried_run_keeps_the_turn_last_seen():
+    """Frames 0–19 seen, 20–24 vanishing (the estimate tilting), 25–59 carried 10 cm in: the run and the
+    vanishing frames hold the turn last seen, and keep their positions (where the hand let go is the
+    tracker's to say: it takes the frames of the hand leaving back)."""
+    x = np.r_[np.linspace(0, 0.05, 25), np.linspace(0.05, 0.15, 20), np.full(15, 0.15)]
     tilted = _path(np.stack([x, 0 * x, 0 * x], 1), np.r_[np.zeros(20), np.radians(np.linspace(2, 10, 40))])
     confidence = np.r_[np.full(20, 0.9), np.linspace(0.7, 0.5, 5), np.zeros(35)]
     carried = np.r_[np.zeros(25, bool), np.ones(35, bool)]
     out = settle_carried(tilted, carried, confidence, 0.8)
     assert np.allclose(out[:20], tilted[:20])
     assert np.degrees(rotation_distance(out[20:, :3, :3], np.eye(3)[None])).max() < 1e-6
-    assert np.allclose(out[45:, 0, 3], 0.15, atol=0.0051) and np.allclose(out[:45, :3, 3], tilted[:45, :3, 3])
+    assert np.allclose(out[:, :3, 3], tilted[:, :3, 3])
 
 
 def test_keyframes_follow_the_distance_and_stop_rules():
@@ -140,12 +139,53 @@ def test_grasp_and_release_from_noisy_tracks(task):
         X_WS_true = X_WT @ motion.X_TS
         X_WS = savgol_se3(_noisy(X_WS_true, rng, 0.0008, 0.8))  # about the tracker's jitter
         X_TS = savgol_se3(invert(X_WT) @ X_WS)
-        segments = find_segments(X_WS, X_TS, FPS)
+        segments = find_segments(X_WS, X_TS, FPS, up_W=UP)
         starts = min(v[0] for v in motion.segments.values())
         stops = max(v[1] for v in motion.segments.values())
         assert len(segments) == 1
         assert abs(segments[0].grasp - starts) <= 3, (segments[0].grasp, starts)
         assert abs(segments[0].release - stops) <= 3, (segments[0].release, stops)
+
+
+def _mug_demo(rng) -> tuple[np.ndarray, np.ndarray, int]:
+    """A mug-on-coaster demo with the tracker's jitter: X_WT (N, 4, 4), X_WS (N, 4, 4), the frame it stops."""
+    spec = TASKS["mug-on-coaster"]
+    motion = plan_demo(spec, *task_objects(spec), rng, FPS)
+    X_WT = np.repeat(motion.X_TabT[None], len(motion.times), 0)
+    X_WS = _noisy(X_WT @ motion.X_TS, rng, 0.0008, 0.8)
+    return X_WT, X_WS, max(v[1] for v in motion.segments.values())
+
+
+def _release(X_WT: np.ndarray, X_WS: np.ndarray) -> int:
+    X_WS = savgol_se3(X_WS)
+    segments = find_segments(X_WS, savgol_se3(invert(X_WT) @ X_WS), FPS, up_W=UP)
+    assert len(segments) == 1
+    return segments[0].release
+
+
+def test_a_near_symmetric_sources_estimated_turn_swinging_after_release_is_no_motion():
+    """The estimate of a set-down mug turning 90° about its axis as the leaving hand uncovers its handle
+    (the tracker changing its mind) leaves the release where the mug stopped."""
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        X_WT, X_WS, stop = _mug_demo(rng)
+        swing = (
+            np.clip((np.arange(len(X_WS)) - stop - 8) / 10, 0, 1) * np.pi / 2
+        )  # over 1/3 s, from 8 frames on
+        X_WS[:, :3, :3] = X_WS[:, :3, :3] @ Rotation.from_rotvec(swing[:, None] * [0, 0, 1]).as_matrix()
+        assert abs(_release(X_WT, X_WS) - stop) <= 3
+
+
+def test_the_leaving_hand_dragging_the_estimate_away_and_back_is_no_motion():
+    """After the set-down the estimate is dragged 2.5 cm after the leaving hand and springs back within
+    0.4 s: the release stays where the mug stopped."""
+    rng = np.random.default_rng(12)
+    for _ in range(3):
+        X_WT, X_WS, stop = _mug_demo(rng)
+        t = np.arange(len(X_WS)) - stop - 8
+        bump = np.where((t >= 0) & (t <= 12), np.sin(np.pi * np.clip(t, 0, 12) / 12), 0.0)
+        X_WS[:, :3, 3] += 0.025 * bump[:, None] * np.array([-0.8, 0.0, 0.6])
+        assert abs(_release(X_WT, X_WS) - stop) <= 3
 
 
 def test_speeds_of_a_known_motion():

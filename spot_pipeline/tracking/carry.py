@@ -66,14 +66,18 @@ def _normals(points: np.ndarray, neighbours: int = 12) -> np.ndarray:
 
 
 def _point_to_plane_shift(
-    points: np.ndarray, onto: np.ndarray, start: np.ndarray, config: CarryConfig
+    points: np.ndarray,
+    onto: np.ndarray,
+    start: np.ndarray,
+    config: CarryConfig,
+    surface: tuple[cKDTree, np.ndarray] | None = None,
 ) -> np.ndarray | None:
     """(3,) translation that lays points (M, 3) on the surface through `onto` (K, 3): a point-to-plane
     ICP with Tukey weights, translation only; None when too few points find a partner.
 
     Open3D's ICP would do, but its threads make the result differ from run to run, and a cached
     pipeline must give the same tracks twice."""
-    tree, normals = cKDTree(onto), _normals(onto)
+    tree, normals = surface or (cKDTree(onto), _normals(onto))  # (a search tree, (K, 3) normals) of onto
     offset = np.array(start, np.float64)
     for _ in range(config.icp_iterations):
         distance, match = tree.query(points + offset, distance_upper_bound=config.max_step_m / 2)
@@ -91,9 +95,21 @@ def _point_to_plane_shift(
     return offset
 
 
+def let_go_index(grips: np.ndarray, since_farthest: np.ndarray, back_m: float) -> int:
+    """Which of a carry's grip positions (M, 3), the last one heading back, is where the hand let go:
+    the last that lay about as far from the last one as the grip did while it held the object at the
+    end (the median over `since_farthest` (M,), the frames since it reached farthest, less back_m / 2
+    for the grip's jitter). A last move across the way it leaves (a plate lowered onto its shelf once
+    inside the oven) is kept; measured as the reach from where the carry began, it would be lost."""
+    away = np.linalg.norm(grips - grips[-1], axis=1)  # (M,)
+    holding = float(np.median(away[since_farthest])) if since_farthest.any() else float(away.max())
+    return int(np.nonzero(away >= holding - back_m / 2)[0][-1])
+
+
 class HandCarry:
-    """The grip of a hand on an object, followed from frame to frame by ICP of the points near it; the
-    object is where it was when the carry began, moved as far as the grip has moved since."""
+    """The grip of a hand on an object, followed by ICP of the points near it, frame to frame and then
+    onto the hand as it was when the carry began; the object is where it was when the carry began,
+    moved as far as the grip has moved since."""
 
     def __init__(
         self, X_WO: np.ndarray, grip_O: np.ndarray, obs: Observation, X_WC: np.ndarray, config: CarryConfig
@@ -102,10 +118,22 @@ class HandCarry:
         self.X_WO_start = np.array(X_WO, np.float64)
         self.grip_W = X_WO[:3, :3] @ grip_O + X_WO[:3, 3]  # (3,)
         self.points_W = self._near_grip(obs, X_WC, config.radius_m + config.max_step_m)
+        self.template_W = self.points_W  # the hand as it held the object when the carry began
+        self.template_surface = (
+            (cKDTree(self.template_W), _normals(self.template_W)) if len(self.template_W) else None
+        )
         self.least_visible = 1.0  # the smallest unhidden share of the object while carried
         self.start_W = self.grip_W.copy()
         self.farthest: tuple = (0.0, self.X_WO_start, -1)  # (grip's reach, X_WO there, frame)
         self.most_hidden: tuple = (self.X_WO_start, -1)  # (X_WO, frame) where least of it was unhidden
+        self.path: list[tuple[np.ndarray, np.ndarray, int]] = []  # (grip_W, X_WO, frame) per frame followed
+
+    def let_go(self) -> tuple[np.ndarray, int]:
+        """(X_WO, frame) where the hand, now heading back, let go of the object (`let_go_index`)."""
+        grips = np.array([grip for grip, _, _ in self.path])
+        since = np.array([frame >= self.farthest[2] for _, _, frame in self.path])
+        _, X_WO, frame = self.path[let_go_index(grips, since, self.config.back_m)]
+        return X_WO, frame
 
     def pose(self) -> np.ndarray:
         """(4, 4) X_WO of the object now: its start pose shifted with the grip (the hand's rigid hold,
@@ -148,15 +176,24 @@ class HandCarry:
         current = self._near_grip(obs, X_WC, config.radius_m)
         if len(current) < config.min_points:
             return None
-        # The start: how far the middle of what lies near the grip moved (exact for a hand wholly near it).
+        # The start: how far the middle of what lies near the grip moved (exact for a hand wholly near it;
+        # a hand seen face on pins its slide along the face no other way).
         before = previous[np.linalg.norm(previous - self.grip_W, axis=1) < config.radius_m]
-        offset = (
+        start = (
             before.mean(axis=0) - current.mean(axis=0) if len(before) >= config.min_points else np.zeros(3)
         )
-        offset = _point_to_plane_shift(current, previous, offset, config)
-        if offset is None:
+        step = _point_to_plane_shift(current, previous, start, config)
+        if step is None:
             return None
-        shift = -offset  # this frame's points came from the last frame's by the opposite shift
+        # Frame to frame the matching drifts a few mm a frame along surfaces that do not pin it (an arm
+        # reaching into an oven), even while the hand rests. The hand holds still on the object, so its
+        # points are matched, from there, to the hand as it was when the carry began, moved by the
+        # grip's shift so far.
+        so_far = self.grip_W - self.start_W
+        offset = _point_to_plane_shift(current, self.template_W, step - so_far, config, self.template_surface)
+        # Too little of the first hand left in view: this frame's points came from the last frame's by
+        # the opposite of the step.
+        shift = -step if offset is None else -offset - so_far
         if np.linalg.norm(shift) > config.max_step_m:
             return None
         moved = self.grip_W + shift

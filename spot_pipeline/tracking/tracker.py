@@ -402,15 +402,16 @@ class ObjectTracker:
         reach = float(np.linalg.norm(carry.grip_W - carry.start_W))
         if reach >= carry.farthest[0]:
             carry.farthest = (reach, X_WO, self.frames)
+        carry.path.append((carry.grip_W.copy(), X_WO, self.frames))
         # Let go: the hand heads back the way it came, or would bring the object out into view where it
         # is not seen. What goes into hiding is not taken out unseen: the object stays where the hand
-        # had taken it farthest or, brought out, where it was most hidden; the frames since then were
-        # the hand leaving, and are taken back.
+        # let it go or, brought out, where it was most hidden; the frames since then were the hand
+        # leaving, and are taken back.
         back = reach < carry.farthest[0] - config.back_m
         out = self.visible > carry.least_visible + config.reemerge and fit < self.config.recover
         if back or out:
             self.carry = None
-            X_WO, frame = carry.farthest[1:] if back else carry.most_hidden
+            X_WO, frame = carry.let_go() if back else carry.most_hidden
             self.history[-1] = X_WO
             self.retract = (self.frames - frame - 1, X_WO)
             return False

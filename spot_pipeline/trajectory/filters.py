@@ -114,9 +114,6 @@ def speeds(X: np.ndarray, fps: float, window: int = 9, order: int = 2) -> tuple[
     return np.linalg.norm(linear, axis=1), np.linalg.norm(angular, axis=1)
 
 
-ARRIVED_M = 0.005  # a carried object this close to the farthest it got has arrived
-
-
 def runs(mask: np.ndarray, start: int = 0) -> list[tuple[int, int]]:
     """The runs of True in a bool array (N,) from `start` on, as [begin, end) index pairs."""
     padded = np.concatenate([[False], np.asarray(mask[start:], bool), [False]])
@@ -127,18 +124,13 @@ def runs(mask: np.ndarray, start: int = 0) -> list[tuple[int, int]]:
 def settle_carried(
     X: np.ndarray, carried: np.ndarray, confidence: np.ndarray, seen_confidence: float
 ) -> np.ndarray:
-    """Poses (N, 4, 4) with each run of carried frames (a hidden object following its hand) cleaned: its
-    turn, and that of the frames in which it vanished, is the one last seen with at least
-    seen_confidence (a hidden object's turn cannot be seen, and as it vanished it was judged on ever
-    less of itself), and after its farthest point from where the run began it stays there (the hand
-    lets go where it took the object farthest; what follows is the hand leaving)."""
+    """Poses (N, 4, 4) with each run of carried frames (a hidden object following its hand) given the
+    turn last seen with at least seen_confidence, through the frames in which it vanished: a hidden
+    object's turn cannot be seen, and as it vanished it was judged on ever less of itself. (Where the
+    hand let go, the tracker has already put the frames of the hand leaving back.)"""
     out = X.copy()
     for i, end in runs(carried):
         seen = np.nonzero((confidence[:i] >= seen_confidence) & ~carried[:i])[0]
         if len(seen):  # from then on, through the frames in which it vanished
             out[seen[-1] + 1 : end, :3, :3] = X[seen[-1], :3, :3]
-        # The first frame about as far as it got: later maxima are the grip's jitter at rest.
-        reach = np.linalg.norm(X[i:end, :3, 3] - X[i, :3, 3], axis=1)
-        farthest = i + int(np.argmax(reach >= reach.max() - ARRIVED_M))
-        out[farthest:end] = out[farthest]
     return out

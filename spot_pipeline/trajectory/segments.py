@@ -8,12 +8,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from spot_pipeline.geometry import rotation_distance
-from spot_pipeline.trajectory.canonical import average_pose
+from spot_pipeline.trajectory.canonical import WORLD_UP, average_pose
 from spot_pipeline.trajectory.filters import runs, speeds
 
 SPEED_WINDOW = 9  # frames of the Savitzky–Golay derivative
 NOISE_MARGIN = 1.5  # a pace within this factor of the resting pace is noise, not slowing down
-MIN_PACE = 0.5  # and so is one under this share of the still speed (a held, hidden object rests exactly)
+MIN_PACE = 1 / 3  # and so is one under this share of the still speed (a held, hidden object rests exactly)
+EXCURSION_RATIO = 2.0  # an excursion goes at least this much farther out than where it ends
 
 
 @dataclass
@@ -26,13 +27,19 @@ class SegmentConfig:
     move_m: float = 0.02  # the source has surely moved once this far from where it rested
     move_deg: float = 45.0  # ... or turned this far; a rest holds no turn farther than this from its end
     still_m_s: float = 0.03  # below this speed it is at rest
-    # After the release the source stays this close (and settle_deg) to its rest. The turn is loose: the
-    # estimate of a resting mug turns as the leaving hand uncovers its handle.
+    # After the release the source stays this close to its rest in height (settle_m) and across
+    # (settle_across_m), and tilts no more than settle_deg. A set-down ends in height, so height is held
+    # tight (a plate's last 8 mm onto its shelf is motion); across is looser, because a hand still on
+    # an object hidden deep in a vase biases its estimate sideways by up to a centimetre.
     settle_m: float = 0.005
+    settle_across_m: float = 0.01
     settle_deg: float = 45.0
     rest_frames: int = 8  # frames that define a rest pose (and the shortest rest at the video's end)
     min_rest_s: float = 3.0  # a rest this long ends a manipulation; a shorter pause (a pour) does not
     blip_frames: int = 3  # a rest broken by this few moving frames (tracking noise) is still a rest
+    # In the target frame, a rest broken for up to this long by a motion out and back (`_excursions`)
+    # is still a rest: the leaving hand dragging the estimate, not the object moving.
+    excursion_s: float = 1.0
 
 
 @dataclass
@@ -45,34 +52,40 @@ class Segment:
 
 
 def find_segments(
-    X_WS: np.ndarray, X_TS: np.ndarray, fps: float, config: SegmentConfig | None = None
+    X_WS: np.ndarray,
+    X_TS: np.ndarray,
+    fps: float,
+    config: SegmentConfig | None = None,
+    up_W: np.ndarray = WORLD_UP,
 ) -> list[Segment]:
     """Manipulations in a demo from the smoothed source poses in the world and in the target frame
     (each (N, 4, 4)): each starts where the source leaves its rest pose in the world and ends where it
-    has come to rest in the target frame; the next one is looked for after that."""
+    has come to rest in the target frame; the next one is looked for after that.
+
+    A rest's turns are tilts: how far the source's axis that points up at the rest (`up_W` in the
+    world) leans from where it points then. A turn about that axis is the estimate of a near-symmetric
+    object (a mug whose handle the hand uncovers, a plant) changing its mind, not the object moving."""
     config = config or SegmentConfig()
     still_world, _ = _still(X_WS, fps, config)
     still_target, pace_target = _still(X_TS, fps, config)
+    excursions = _excursions(X_TS, still_target, round(config.excursion_s * fps), config)
+    still_target |= excursions
     segments, start, n = [], 0, len(X_WS)
     while start < n - config.rest_frames:
-        moved = _first_moved(X_WS, start, config)
+        moved = _first_moved(X_WS, start, up_W, excursions, config)
         if moved is None:
             break
         before = np.nonzero(still_world[start:moved])[0]
         grasp = start + (int(before[-1]) if len(before) else 0)
-        rest_start, rest_end = _release(X_TS, still_target, moved, fps, config)
-        release = min(_settled(X_TS, rest_start, rest_end, config), rest_end - 1)
+        rest_start, rest_end = _release(X_TS, X_WS, up_W, still_target, moved, fps, config)
+        release = min(_settled(X_TS, X_WS, up_W, rest_start, rest_end, excursions, config), rest_end - 1)
         # Still slowing down: on to where the pace reaches the rest's own noise.
         floor = max(
             NOISE_MARGIN
             * float(np.median(pace_target[max(rest_end - config.rest_frames, rest_start) : rest_end])),
             MIN_PACE,
         )
-        while (
-            release < rest_end - 1
-            and pace_target[release] > floor
-            and pace_target[release + 1] < pace_target[release]
-        ):
+        while release < rest_end - 1 and pace_target[release] > floor:
             release += 1
         segments.append(Segment(grasp, release, len(segments)))
         start = release + 1
@@ -96,17 +109,49 @@ def _still(X: np.ndarray, fps: float, config: SegmentConfig) -> tuple[np.ndarray
     return out, pace
 
 
-def _first_moved(X: np.ndarray, start: int, config: SegmentConfig) -> int | None:
-    """First frame after start that lies surely away from the rest pose at start."""
+def _excursions(X: np.ndarray, still: np.ndarray, longest: int, config: SegmentConfig) -> np.ndarray:
+    """(N,) bool: the frames of moving runs inside the video, at most `longest` frames long, that go
+    out and come back: the still frame after lies within move_m and move_deg of the one before, and
+    the run's farthest point from it lies EXCURSION_RATIO times farther than that. A short slow move
+    (a mug's last set-down) only goes."""
+    out, n = np.zeros(len(still), bool), len(still)
+    moving = ~still
+    for i, end in runs(still):  # a motion paused for a blip's length is one motion
+        if i > 0 and end < n and end - i <= config.blip_frames:
+            moving[i:end] = True
+    for i, end in runs(moving):
+        if i == 0 or end == n or end - i > longest:
+            continue
+        metres = float(np.linalg.norm(X[end, :3, 3] - X[i - 1, :3, 3]))
+        degrees = float(np.degrees(rotation_distance(X[end, :3, :3], X[i - 1, :3, :3])))
+        out_m = float(np.linalg.norm(X[i:end, :3, 3] - X[end, :3, 3], axis=1).max())
+        if metres <= config.move_m and degrees <= config.move_deg and out_m >= EXCURSION_RATIO * metres:
+            out[i:end] = True
+    return out
+
+
+def _first_moved(
+    X: np.ndarray, start: int, up_W: np.ndarray, excursions: np.ndarray, config: SegmentConfig
+) -> int | None:
+    """First frame after start that lies surely away from the rest pose at start (world poses X): moved
+    move_m, or tilted move_deg (a turn about the up axis is the estimate of a near-symmetric object),
+    outside the excursions (N,) of the estimate after a leaving hand."""
     rest = average_pose(X[start : start + config.rest_frames])
     metres = np.linalg.norm(X[start:, :3, 3] - rest[:3, 3], axis=1)
-    degrees = np.degrees(rotation_distance(X[start:, :3, :3], rest[:3, :3]))
-    moved = np.nonzero((metres > config.move_m) | (degrees > config.move_deg))[0]
+    up_S = rest[:3, :3].T @ up_W  # (3,) the source's axis that points up at rest
+    degrees = np.degrees(np.arccos(np.clip(X[start:, :3, :3] @ up_S @ up_W, -1.0, 1.0)))
+    moved = np.nonzero(((metres > config.move_m) | (degrees > config.move_deg)) & ~excursions[start:])[0]
     return None if len(moved) == 0 else start + int(moved[0])
 
 
 def _release(
-    X: np.ndarray, still: np.ndarray, moved: int, fps: float, config: SegmentConfig
+    X: np.ndarray,
+    X_WS: np.ndarray,
+    up_W: np.ndarray,
+    still: np.ndarray,
+    moved: int,
+    fps: float,
+    config: SegmentConfig,
 ) -> tuple[int, int]:
     """The rest [start, end) after `moved` that ends the manipulation: the first run of still frames
     that lasts min_rest_s (or to the video's end, if at least rest_frames long) once the frames turned
@@ -115,21 +160,45 @@ def _release(
     n = len(still)
     hold = max(round(config.min_rest_s * fps), config.rest_frames)
     for i, end in runs(still, moved):
-        rest = average_pose(X[max(end - config.rest_frames, i) : end])
-        turned = np.nonzero(rotation_distance(X[i:end, :3, :3], rest[:3, :3]) > np.radians(config.move_deg))[
-            0
-        ]
+        tilt = _tilt(X, X_WS, up_W, i, end, config)
+        turned = np.nonzero(tilt > np.radians(config.move_deg))[0]
         start = i + (int(turned[-1]) + 1 if len(turned) else 0)
         if end - start >= hold or (end == n and end - start >= config.rest_frames):
             return start, end
     return n - 1, n
 
 
-def _settled(X: np.ndarray, start: int, end: int, config: SegmentConfig) -> int:
-    """The first frame of the rest [start, end) from which the poses stay within settle_m and settle_deg
-    of where the rest ends: a slow last drop is still motion."""
-    rest = average_pose(X[max(end - config.rest_frames, start) : end])
-    metres = np.linalg.norm(X[start:end, :3, 3] - rest[:3, 3], axis=1)
-    degrees = np.degrees(rotation_distance(X[start:end, :3, :3], rest[:3, :3]))
-    away = np.nonzero((metres > config.settle_m) | (degrees > config.settle_deg))[0]
+def _tilt(
+    X: np.ndarray, X_WS: np.ndarray, up_W: np.ndarray, start: int, end: int, config: SegmentConfig
+) -> np.ndarray:
+    """(end - start,) radians: how far the source's up axis at the end of [start, end) leans, in each
+    frame, from where it points there (poses X (N, 4, 4) in the target frame, X_WS in the world)."""
+    last = slice(max(end - config.rest_frames, start), end)
+    up_S = average_pose(X_WS[last])[:3, :3].T @ up_W  # (3,) the source's axis that points up at rest
+    up_rest = average_pose(X[last])[:3, :3] @ up_S
+    return np.arccos(np.clip(X[start:end, :3, :3] @ up_S @ up_rest, -1.0, 1.0))
+
+
+def _settled(
+    X: np.ndarray,
+    X_WS: np.ndarray,
+    up_W: np.ndarray,
+    start: int,
+    end: int,
+    excursions: np.ndarray,
+    config: SegmentConfig,
+) -> int:
+    """The first frame of the rest [start, end) from which the poses, excursions aside, stay within
+    settle_m and settle_deg (of tilt) of where the rest ends: a slow last drop is still motion."""
+    last = slice(max(end - config.rest_frames, start), end)
+    rest = average_pose(X[last])
+    up_T = rest[:3, :3] @ average_pose(X_WS[last])[:3, :3].T @ up_W  # (3,) the world's up in the target frame
+    offset = X[start:end, :3, 3] - rest[:3, 3]  # (M, 3)
+    rise = offset @ up_T
+    across = np.linalg.norm(offset - rise[:, None] * up_T, axis=1)
+    degrees = np.degrees(_tilt(X, X_WS, up_W, start, end, config))
+    away = (
+        (np.abs(rise) > config.settle_m) | (across > config.settle_across_m) | (degrees > config.settle_deg)
+    )
+    away = np.nonzero(away & ~excursions[start:end])[0]
     return start + (int(away[-1]) + 1 if len(away) else 0)
