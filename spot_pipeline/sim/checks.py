@@ -9,6 +9,7 @@ import numpy as np
 
 from spot_pipeline.geometry import transform_points
 from spot_pipeline.sim.assets import TaskAssets
+from spot_pipeline.trajectory.canonical import axis_lean
 
 PLACE, POUR = "place", "pour"
 POUR_TILT_DEG = 30.0  # demos tilting further than this are pours
@@ -26,8 +27,7 @@ class CheckConfig:
 
 def tilt_deg(X_TS: np.ndarray, up_S: np.ndarray, up_T: np.ndarray) -> np.ndarray:
     """(N,) angle between the source's up axis and the target's, for poses (N, 4, 4)."""
-    axis = np.einsum("nij,j->ni", X_TS[..., :3, :3].reshape(-1, 3, 3), up_S)
-    return np.degrees(np.arccos(np.clip(axis @ up_T, -1.0, 1.0)))
+    return np.degrees(axis_lean(X_TS[..., :3, :3].reshape(-1, 3, 3), up_S, up_T))
 
 
 @dataclass

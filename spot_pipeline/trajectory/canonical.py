@@ -97,6 +97,12 @@ def tilt(X_TS: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(X_TS[:, 2, 2], -1.0, 1.0))
 
 
+def axis_lean(R: np.ndarray, axis: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Angle (N,) radians between an object's axis (3,), turned by each rotation of R (N, 3, 3), and
+    `up` (3,): how far that axis leans."""
+    return np.arccos(np.clip(R @ axis @ up, -1.0, 1.0))
+
+
 WORLD_UP = np.array([0.0, 1.0, 0.0])  # ARKit's world: +Y against gravity
 
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from spot_pipeline.geometry import rotation_distance
-from spot_pipeline.trajectory.canonical import WORLD_UP, average_pose
+from spot_pipeline.trajectory.canonical import WORLD_UP, average_pose, axis_lean
 from spot_pipeline.trajectory.filters import runs, speeds
 
 SPEED_WINDOW = 9  # frames of the Savitzky–Golay derivative
@@ -25,7 +25,7 @@ class SegmentConfig:
     # Translation decides; turns count only when large, because the estimated turn of a near-symmetric
     # object (a mug whose handle the hand covers, a plate) jumps while the object itself rests.
     move_m: float = 0.02  # the source has surely moved once this far from where it rested
-    move_deg: float = 45.0  # ... or turned this far; a rest holds no turn farther than this from its end
+    move_deg: float = 45.0  # ... or tilted this far; a rest holds no tilt farther than this from its end
     still_m_s: float = 0.03  # below this speed it is at rest
     # After the release the source stays this close to its rest in height (settle_m) and across
     # (settle_across_m), and tilts no more than settle_deg. A set-down ends in height, so height is held
@@ -138,8 +138,7 @@ def _first_moved(
     outside the excursions (N,) of the estimate after a leaving hand."""
     rest = average_pose(X[start : start + config.rest_frames])
     metres = np.linalg.norm(X[start:, :3, 3] - rest[:3, 3], axis=1)
-    up_S = rest[:3, :3].T @ up_W  # (3,) the source's axis that points up at rest
-    degrees = np.degrees(np.arccos(np.clip(X[start:, :3, :3] @ up_S @ up_W, -1.0, 1.0)))
+    degrees = np.degrees(axis_lean(X[start:, :3, :3], rest[:3, :3].T @ up_W, up_W))
     moved = np.nonzero(((metres > config.move_m) | (degrees > config.move_deg)) & ~excursions[start:])[0]
     return None if len(moved) == 0 else start + int(moved[0])
 
@@ -154,29 +153,29 @@ def _release(
     config: SegmentConfig,
 ) -> tuple[int, int]:
     """The rest [start, end) after `moved` that ends the manipulation: the first run of still frames
-    that lasts min_rest_s (or to the video's end, if at least rest_frames long) once the frames turned
+    that lasts min_rest_s (or to the video's end, if at least rest_frames long) once the frames tilted
     more than move_deg from where it ends are cut off its start (a kettle held still while pouring is
     not at rest); else the video's last frame."""
     n = len(still)
     hold = max(round(config.min_rest_s * fps), config.rest_frames)
     for i, end in runs(still, moved):
-        tilt = _tilt(X, X_WS, up_W, i, end, config)
-        turned = np.nonzero(tilt > np.radians(config.move_deg))[0]
+        rest, up_S = _rest_and_up(X, X_WS, up_W, i, end, config)
+        turned = np.nonzero(
+            axis_lean(X[i:end, :3, :3], up_S, rest[:3, :3] @ up_S) > np.radians(config.move_deg)
+        )[0]
         start = i + (int(turned[-1]) + 1 if len(turned) else 0)
         if end - start >= hold or (end == n and end - start >= config.rest_frames):
             return start, end
     return n - 1, n
 
 
-def _tilt(
+def _rest_and_up(
     X: np.ndarray, X_WS: np.ndarray, up_W: np.ndarray, start: int, end: int, config: SegmentConfig
-) -> np.ndarray:
-    """(end - start,) radians: how far the source's up axis at the end of [start, end) leans, in each
-    frame, from where it points there (poses X (N, 4, 4) in the target frame, X_WS in the world)."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pose (4, 4) where the rest [start, end) ends (poses X (N, 4, 4) in the target frame), and the
+    source's axis (3,) that points up in the world there (X_WS (N, 4, 4))."""
     last = slice(max(end - config.rest_frames, start), end)
-    up_S = average_pose(X_WS[last])[:3, :3].T @ up_W  # (3,) the source's axis that points up at rest
-    up_rest = average_pose(X[last])[:3, :3] @ up_S
-    return np.arccos(np.clip(X[start:end, :3, :3] @ up_S @ up_rest, -1.0, 1.0))
+    return average_pose(X[last]), average_pose(X_WS[last])[:3, :3].T @ up_W
 
 
 def _settled(
@@ -189,14 +188,14 @@ def _settled(
     config: SegmentConfig,
 ) -> int:
     """The first frame of the rest [start, end) from which the poses, excursions aside, stay within
-    settle_m and settle_deg (of tilt) of where the rest ends: a slow last drop is still motion."""
-    last = slice(max(end - config.rest_frames, start), end)
-    rest = average_pose(X[last])
-    up_T = rest[:3, :3] @ average_pose(X_WS[last])[:3, :3].T @ up_W  # (3,) the world's up in the target frame
+    settle_m in height, settle_across_m across and settle_deg of tilt of where the rest ends: a slow
+    last drop is still motion."""
+    rest, up_S = _rest_and_up(X, X_WS, up_W, start, end, config)
+    up_T = rest[:3, :3] @ up_S  # (3,) the world's up in the target frame
     offset = X[start:end, :3, 3] - rest[:3, 3]  # (M, 3)
     rise = offset @ up_T
     across = np.linalg.norm(offset - rise[:, None] * up_T, axis=1)
-    degrees = np.degrees(_tilt(X, X_WS, up_W, start, end, config))
+    degrees = np.degrees(axis_lean(X[start:end, :3, :3], up_S, up_T))
     away = (
         (np.abs(rise) > config.settle_m) | (across > config.settle_across_m) | (degrees > config.settle_deg)
     )
