@@ -13,32 +13,36 @@ from policy_fixtures import TINY, synthetic_demos
 from spot_pipeline.bench.train import pose_error, tilt_ok
 from spot_pipeline.dataset.native import META_FILE
 from spot_pipeline.errors import InputError
-from spot_pipeline.policy.conv import Conv1d, ConvTranspose1d, SameConv1d
+from spot_pipeline.policy.conv import SameConv1d
 from spot_pipeline.policy.data import Normaliser, Symmetry, end_labels, make_samples, read_symmetries
 from spot_pipeline.policy.diffusion import DDIM
+from spot_pipeline.policy.flat import FlatUnet
 from spot_pipeline.policy.network import NetworkConfig
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.policy.train import TrainConfig, augment, train
 from spot_pipeline.policy.unet import ConditionalUnet1D
 
 
-def test_convolutions_match_pytorchs_at_every_length():
-    same, strided, transposed = (
-        SameConv1d(6, 5, 5),
-        Conv1d(6, 5, 3, stride=2, padding=1),
-        ConvTranspose1d(6, 5, 4, 2, 1),
-    )
+def test_the_trimmed_convolution_matches_pytorchs_at_every_length():
+    same = SameConv1d(6, 5, 5)
     for T in (1, 2, 3, 4, 7):
         x = torch.randn(3, 6, T)
-        cases = [
-            (same, torch.nn.functional.conv1d(x, same.weight, same.bias, padding=2)),
-            (strided, torch.nn.functional.conv1d(x, strided.weight, strided.bias, stride=2, padding=1)),
-            (transposed, torch.nn.functional.conv_transpose1d(x, transposed.weight, transposed.bias, 2, 1)),
-        ]
-        for conv, expected in cases:
-            torch.testing.assert_close(conv.train()(x), expected)  # the training path
-            with torch.inference_mode():
-                torch.testing.assert_close(conv.eval()(x), expected)  # the cached matrix products
+        torch.testing.assert_close(same(x), torch.nn.functional.conv1d(x, same.weight, same.bias, padding=2))
+
+
+def test_the_flat_unet_matches_the_layered_one():
+    """Every convolution as one matrix product of flat vectors: the same output for a batch of steps."""
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(9, 12, (16, 32, 48), 5, 16, groups=4).eval()
+    with torch.no_grad():
+        for norm in (m for m in unet.modules() if isinstance(m, torch.nn.GroupNorm)):
+            norm.weight.normal_(1.0, 0.3), norm.bias.normal_(0.0, 0.3)  # not the identity they start as
+    flat = FlatUnet(unet, 4, 9)
+    x, steps, cond = torch.randn(3, 4, 9), torch.tensor([0, 40, 90]), torch.randn(3, 12)
+    with torch.inference_mode():
+        expected = unet(x, steps, cond)
+        films = flat.expand_films(unet.films(steps, cond))
+        torch.testing.assert_close(flat(x, films), expected, atol=1e-5, rtol=1e-5)
 
 
 def test_step_and_condition_films_add_up_to_the_films():

@@ -188,11 +188,42 @@ def test_the_leaving_hand_dragging_the_estimate_away_and_back_is_no_motion():
         assert abs(_release(X_WT, X_WS) - stop) <= 3
 
 
+def test_the_closing_hand_pulling_the_estimate_sideways_before_the_lift_is_no_motion():
+    """As the hand closes on the mug its estimate swings 8 mm sideways and back (over 0.4 s, ending as the
+    lift begins): the grasp stays where the mug starts to rise."""
+    rng = np.random.default_rng(13)
+    spec = TASKS["mug-on-coaster"]
+    for _ in range(3):
+        motion = plan_demo(spec, *task_objects(spec), rng, FPS)
+        X_WT = np.repeat(motion.X_TabT[None], len(motion.times), 0)
+        X_WS = _noisy(X_WT @ motion.X_TS, rng, 0.0008, 0.8)
+        start = min(v[0] for v in motion.segments.values())
+        t = np.arange(len(X_WS)) - start + 12
+        swing = np.where((t >= 0) & (t <= 12), np.sin(np.pi * np.clip(t, 0, 12) / 12), 0.0)
+        X_WS[:, :3, 3] += 0.008 * swing[:, None] * np.array([0.6, -0.8, 0.0])
+        X_WS = savgol_se3(X_WS)
+        segments = find_segments(X_WS, savgol_se3(invert(X_WT) @ X_WS), FPS, up_W=UP)
+        assert len(segments) == 1 and abs(segments[0].grasp - start) <= 3, (segments[0].grasp, start)
+
+
 def test_speeds_of_a_known_motion():
     s = np.arange(60) / FPS
     X = _path(np.stack([0.1 * s, 0 * s, 0 * s], 1), np.radians(30) * s)
     linear, angular = speeds(X, FPS)
     assert np.allclose(linear, 0.1, atol=1e-9) and np.allclose(np.degrees(angular), 30, atol=1e-6)
+
+
+def test_a_still_target_keeps_one_pose_through_a_wavering_of_its_estimate():
+    """A symmetric target whose estimated yaw wanders 60° over the video and whose position is pulled 2 cm
+    for 8 frames (a plant going in) keeps one pose throughout: the stays on either side are one."""
+    rng = np.random.default_rng(4)
+    positions = np.tile([0.1, 0.2, 0.0], (150, 1))
+    positions[120:128, 0] += 0.02
+    estimate = _noisy(_path(positions, np.radians(np.linspace(0, 60, 150))), rng)
+    used, moving = robust_target(estimate, np.ones(150, bool), 0.015, np.radians(5), 15)
+    apart = np.degrees(rotation_distance(used[:, :3, :3], used[:1, :3, :3]))
+    assert not moving.any() and apart.max() < 1e-6
+    assert np.linalg.norm(used[:, :3, 3] - [0.1, 0.2, 0.0], axis=1).max() < 0.002
 
 
 def test_a_turn_of_the_estimate_without_displacement_is_not_a_motion():

@@ -55,12 +55,14 @@ class DDIM:
         """Deterministic DDIM (η = 0) from pure noise (B, T, D); denoise(x_t, steps) is the network."""
         x = noise
         steps = self.timesteps()
+        # The schedule's numbers as Python floats: a few-step sample is a chain of small operations, and
+        # each on a 0-d tensor costs as much as one on the sample.
+        bars = [float(self.alpha_bars[t]) for t in steps] + [1.0]
         for i, t in enumerate(steps):
-            a_t = self.alpha_bars[t]
-            a_prev = self.alpha_bars[steps[i + 1]] if i + 1 < len(steps) else torch.tensor(1.0)
+            a_t, a_prev = bars[i], bars[i + 1]
             out = denoise(x, torch.full((x.shape[0],), t, dtype=torch.long))
-            x0 = (x - (1 - a_t).sqrt() * out) / a_t.sqrt() if self.prediction == "epsilon" else out
+            x0 = (x - math.sqrt(1 - a_t) * out) / math.sqrt(a_t) if self.prediction == "epsilon" else out
             x0 = x0.clamp(-self.clip, self.clip)
-            eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()  # consistent with the clipped x0
-            x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+            eps = (x - math.sqrt(a_t) * x0) / math.sqrt(1 - a_t)  # consistent with the clipped x0
+            x = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
         return x

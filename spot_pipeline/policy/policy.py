@@ -17,7 +17,8 @@ from spot_pipeline.errors import InputError
 from spot_pipeline.policy import language
 from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turns
 from spot_pipeline.policy.diffusion import DDIM
-from spot_pipeline.policy.network import NetworkConfig, PolicyNetwork
+from spot_pipeline.policy.flat import FlatUnet
+from spot_pipeline.policy.network import POSE_DIM, NetworkConfig, PolicyNetwork
 
 CHECKPOINT_FORMAT = "spot-policy/1"
 # A prediction this small is a chain of tiny matrix products: a second thread only adds hand-offs.
@@ -89,7 +90,7 @@ class Policy:
         self._embeddings = {d: e for d, e in zip(tasks.values(), embeddings, strict=True)}
         self.meta = meta or {}
         self.ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
-        self._step_films: tuple[int, list[torch.Tensor]] | None = None
+        self._flat: tuple[int, FlatUnet, list[torch.Tensor]] | None = None
 
     # --- persistence ---------------------------------------------------------------------------
 
@@ -182,12 +183,16 @@ class Policy:
         encoded = [self.normaliser.encode(X[:, None] @ poses).float() for X in (turn, turn_now)]
         return encoded[0], encoded[1], turn
 
-    def _films_of_steps(self) -> list[torch.Tensor]:
-        version = sum(p._version for p in self.network.unet.parameters())
-        if self._step_films is None or self._step_films[0] != version:
+    def _flat_unet(self) -> tuple[FlatUnet, list[torch.Tensor]]:
+        """The flattened UNet and each block's FiLM part from every inference step (S, 2·C·T), made
+        again when the weights have changed (an optimiser step or a load updates them in place)."""
+        unet = self.network.unet
+        version = sum(p._version for p in unet.parameters())
+        if self._flat is None or self._flat[0] != version:
+            flat = FlatUnet(unet, self.config.network.horizon, POSE_DIM)
             steps = torch.tensor(self.ddim.timesteps())
-            self._step_films = (version, self.network.unet.step_films(steps))
-        return self._step_films[1]
+            self._flat = (version, flat, flat.expand_films(unet.step_films(steps)))
+        return self._flat[1], self._flat[2]
 
     def predict(
         self,
@@ -213,14 +218,13 @@ class Policy:
         stages = torch.as_tensor(np.broadcast_to(stage, (B,)).astype(np.int64))
         net = self.network
         cond = net.condition(obs, lang, stages)  # (B, G)
-        cond_parts = net.unet.cond_films(cond)
-        step_parts = self._films_of_steps()
+        flat, step_parts = self._flat_unet()
+        cond_parts = flat.expand_films(net.unet.cond_films(cond))  # (B, 2·C·T) per block
         order = {t: i for i, t in enumerate(self.ddim.timesteps())}
 
         def denoise(x: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
             i = order[int(steps[0])]
-            films = [c + s[i] for c, s in zip(cond_parts, step_parts, strict=True)]
-            return net.unet(x, steps, cond, films=films)
+            return flat(x, [c + s[i] for c, s in zip(cond_parts, step_parts, strict=True)])
 
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         noise = torch.randn((B, self.config.network.horizon, 9), generator=generator)

@@ -55,12 +55,12 @@ def robust_target(
 
     While the target stays in place it keeps one pose, the average over the longest stretch in which
     its orientation held too: a turn of the estimate without any displacement (a mug whose handle
-    came into view) is the tracker changing its mind, not the target moving. Where it moves, the
-    per-frame pose is used.
+    came into view) is the tracker changing its mind, not the target moving; so is a short stretch of
+    the estimate away and back. Where it moves, the per-frame pose is used.
     """
     out = X_WT.copy()
     moving = np.ones(len(X_WT), bool)
-    runs = static_runs(X_WT, good, tol_m, np.inf, min_frames)
+    runs = _join_in_place(X_WT, good, static_runs(X_WT, good, tol_m, np.inf, min_frames), tol_m, min_frames)
     for start, end in runs:
         held = static_runs(X_WT[start:end], good[start:end], tol_m, tol_rad, min(min_frames, end - start))
         a, b = max(held, key=lambda run: run[1] - run[0]) if held else (0, end - start)
@@ -85,6 +85,25 @@ def robust_target(
         out[gap_start:gap_end] = before if before is not None else after
         moving[gap_start:gap_end] = False
     return out, moving
+
+
+def _join_in_place(
+    X_WT: np.ndarray, good: np.ndarray, runs: list[tuple[int, int]], tol_m: float, min_frames: int
+) -> list[tuple[int, int]]:
+    """Static runs with the wavering between them joined: two runs a few runs' length apart (the source
+    going in front of the target) whose average positions lie within tol_m are one stay in one place,
+    whatever the turn of the estimate on either side (a vase's yaw wanders as a plant goes in)."""
+    out: list[tuple[int, int]] = []
+    for start, end in runs:
+        if out and start - out[-1][1] < WAVER_RUNS * min_frames:
+            a, b = out[-1]
+            before = X_WT[a:b, :3, 3][good[a:b]].mean(axis=0)
+            here = X_WT[start:end, :3, 3][good[start:end]].mean(axis=0)
+            if np.linalg.norm(before - here) <= tol_m:
+                out[-1] = (a, end)
+                continue
+        out.append((start, end))
+    return out
 
 
 def source_in_target(X_WT: np.ndarray, X_WS: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from spot_pipeline.trajectory.filters import runs, speeds
 
 SPEED_WINDOW = 9  # frames of the Savitzky–Golay derivative
 NOISE_MARGIN = 1.5  # a pace within this factor of the resting pace is noise, not slowing down
-MIN_PACE = 1 / 3  # and so is one under this share of the still speed (a held, hidden object rests exactly)
+MIN_PACE = 1 / 4  # and so is one under this share of the still speed (a held, hidden object rests exactly)
 EXCURSION_RATIO = 2.0  # an excursion goes at least this much farther out than where it ends
 
 
@@ -66,7 +66,6 @@ def find_segments(
     world) leans from where it points then. A turn about that axis is the estimate of a near-symmetric
     object (a mug whose handle the hand uncovers, a plant) changing its mind, not the object moving."""
     config = config or SegmentConfig()
-    still_world, _ = _still(X_WS, fps, config)
     still_target, pace_target = _still(X_TS, fps, config)
     excursions = _excursions(X_TS, still_target, round(config.excursion_s * fps), config)
     still_target |= excursions
@@ -75,11 +74,13 @@ def find_segments(
         moved = _first_moved(X_WS, start, up_W, excursions, config)
         if moved is None:
             break
+        still_world, _ = _still(_along_departure(X_WS, start, moved, config), fps, config)
         before = np.nonzero(still_world[start:moved])[0]
         grasp = start + (int(before[-1]) if len(before) else 0)
         rest_start, rest_end = _release(X_TS, X_WS, up_W, still_target, moved, fps, config)
         release = min(_settled(X_TS, X_WS, up_W, rest_start, rest_end, excursions, config), rest_end - 1)
         # Still slowing down: on to where the pace reaches the rest's own noise.
+        pace_target = _settling_pace(X_TS, X_WS, up_W, rest_start, rest_end, fps, config)
         floor = max(
             NOISE_MARGIN
             * float(np.median(pace_target[max(rest_end - config.rest_frames, rest_start) : rest_end])),
@@ -107,6 +108,45 @@ def _still(X: np.ndarray, fps: float, config: SegmentConfig) -> tuple[np.ndarray
         if end - i <= allowed:
             out[i:end] = True
     return out, pace
+
+
+def _along_departure(X: np.ndarray, start: int, moved: int, config: SegmentConfig) -> np.ndarray:
+    """Poses (N, 4, 4) moved only along the way the source left its rest at start (to where it is at
+    `moved`), so that the grasp's speed is the departure's: the estimate of an object under a closing
+    hand jitters sideways by millimetres while the object itself has not begun to move. A departure
+    that is mostly a tilt has no such way; then the poses are kept as they are."""
+    rest = average_pose(X[start : start + config.rest_frames])[:3, 3]
+    way = X[moved, :3, 3] - rest
+    if np.linalg.norm(way) < config.move_m / 2:
+        return X
+    way /= np.linalg.norm(way)
+    out = X.copy()
+    out[:, :3, 3] = ((X[:, :3, 3] - rest) @ way)[:, None] * way  # (N, 3)
+    return out
+
+
+def _settling_pace(
+    X: np.ndarray,
+    X_WS: np.ndarray,
+    up_W: np.ndarray,
+    start: int,
+    end: int,
+    fps: float,
+    config: SegmentConfig,
+) -> np.ndarray:
+    """(N,) the speed in the target frame relative to the still threshold, with motion across the world's
+    up at the rest [start, end) weighed as much less as settle_m is less than settle_across_m: a set-down
+    ends in height, and the estimate of a let-go object drifts sideways."""
+    rest, up_S = _rest_and_up(X, X_WS, up_W, start, end, config)
+    up_T = rest[:3, :3] @ up_S  # (3,)
+    offset = X[:, :3, 3] - rest[:3, 3]  # (N, 3)
+    rise = offset @ up_T
+    weighed = X.copy()
+    weighed[:, :3, 3] = rise[:, None] * up_T + (offset - rise[:, None] * up_T) * (
+        config.settle_m / config.settle_across_m
+    )
+    linear, _ = speeds(weighed, fps, SPEED_WINDOW)
+    return linear / config.still_m_s
 
 
 def _excursions(X: np.ndarray, still: np.ndarray, longest: int, config: SegmentConfig) -> np.ndarray:
