@@ -424,6 +424,23 @@ def test_a_flat_object_is_not_kept_where_the_image_has_other_colours():
         assert np.linalg.norm(step.X_WO[:3, 3]) < 0.005, step.X_WO[:3, 3]
 
 
+def test_a_flat_object_is_not_taken_back_tilted_out_of_its_plane():
+    """A coaster's pose tilted 10° where it lies fits its colours as well; on a table it can only slide,
+    so the tracker does not take such a pose for it, while the flat one stands."""
+    disc = trimesh.creation.cylinder(radius=0.05, height=0.004, sections=48)
+    disc.visual.vertex_colors = [170, 60, 40, 255]
+    obj = TrackedObject("coaster", disc)
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    X_CW = make_pose(cv2.Rodrigues(np.array([-3 * np.pi / 4, 0, 0]))[0], [0.0, 0.0, 0.5])
+    depth = obj.render_in_image(K, X_CW, (160, 120))
+    rgb = np.where((depth > 0)[..., None], [170, 60, 40], [110, 100, 90]).astype(np.uint8)
+    obs = Observation(depth, K, rgb)
+    tracker = ObjectTracker(obj, np.eye(4), TrackConfig(carry=None, hold_colours=True))
+    tilted = X_CW @ make_pose(cv2.Rodrigues(np.array([np.radians(10), 0, 0]))[0])
+    assert tracker._colours_agree(obs, tilted)  # the colours alone would take it
+    assert tracker._colours_hold(obs, X_CW, X_CW) and not tracker._colours_hold(obs, tilted, X_CW)
+
+
 def test_standing_rotations_keep_the_object_up_at_every_turn():
     X_WC = make_pose(Rotation.from_euler("xyz", [-2.3, 0.1, 0.7]).as_matrix(), [0.2, -0.4, 0.5])
     up_O = np.array([0.1, 0.0, 1.0]) / np.linalg.norm([0.1, 0.0, 1.0])

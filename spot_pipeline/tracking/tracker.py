@@ -53,6 +53,7 @@ class TrackConfig:
     # fingers on it, and a searched-for pose costs a search.
     hold_colours: bool = False
     colour_visible: float = 0.5
+    flat_tilt_deg: float = 5.0  # ... and the pose's z axis must stay this close to where it pointed
     spin_every: int = 10  # while tracked, turns about the near-symmetry axis are tried this often (0: never)
     carry: CarryConfig | None = field(default_factory=CarryConfig)  # None: a hidden object is just held
     register: RegisterConfig = field(default_factory=RegisterConfig)
@@ -70,11 +71,16 @@ def for_role(config: TrackConfig, obj: TrackedObject, role: str) -> TrackConfig:
     """The config for an object of a role: the hand carries the source. The target it is put on stays
     put when that hand hides it (a coaster under the mug being set down, a mug under the pouring kettle,
     would otherwise leave with the hand); and where it is flat, its depth is the table's, so its colours
-    must keep agreeing too (a coaster once slid 25 cm along the table at a depth confidence of 0.97)."""
+    must keep agreeing too (a coaster once slid 25 cm along the table at a depth confidence of 0.97),
+    and it carries no momentum: on a table of its own colours nothing stops a flat object that a
+    wrong step set moving (a coaster slid 16 cm after the mug was set on it)."""
     if role == "source":
         return config
     extents = obj.mesh.bounding_box_oriented.extents
-    return dataclasses.replace(config, carry=None, hold_colours=bool(extents.min() < FLAT * extents.max()))
+    flat = bool(extents.min() < FLAT * extents.max())
+    return dataclasses.replace(
+        config, carry=None, hold_colours=flat, velocity=0.0 if flat else config.velocity
+    )
 
 
 @dataclass
@@ -195,9 +201,20 @@ class ObjectTracker:
             >= self.config.min_colour
         )
 
-    def _colours_hold(self, obs: Observation, X_CO: np.ndarray) -> bool:
-        """Whether a tracked pose's colours agree with the image, when the config asks for it."""
-        return not self.config.hold_colours or self._colours_agree(obs, X_CO)
+    def _colours_hold(self, obs: Observation, X_CO: np.ndarray, X_CW: np.ndarray) -> bool:
+        """Whether a tracked pose's colours agree with the image and it lies as flat as it did, when the
+        config asks for it."""
+        flat_ok = self._lies_flat(X_CO, X_CW)
+        return not self.config.hold_colours or (flat_ok and self._colours_agree(obs, X_CO))
+
+    def _lies_flat(self, X_CO: np.ndarray, X_CW: np.ndarray) -> bool:
+        """For a flat object (hold_colours), whether the pose's z axis points where it did: on a table it
+        only slides, and a pose tilted out of its plane fits a hand or the object on it (a coaster found
+        again 10° tilted and 3 cm off under a mug set on it)."""
+        if not self.config.hold_colours:
+            return True
+        up_before, up_now = self.history[-1][:3, 2], (invert(X_CW) @ X_CO)[:3, 2]
+        return float(up_before @ up_now) >= np.cos(np.radians(self.config.flat_tilt_deg))
 
     def _search(
         self, obs: Observation, X_CO: np.ndarray, redetect: Callable | None, X_CW: np.ndarray
@@ -209,7 +226,7 @@ class ObjectTracker:
         for offset in self.perturbations:
             candidate = refine(obs, self.obj, X_CO @ offset, cheap).X_CO
             fit, judged, _ = self._judge(obs, candidate, strict=True)
-            if judged and fit > best_fit and self._colours_hold(obs, candidate):
+            if judged and fit > best_fit and self._colours_hold(obs, candidate, X_CW):
                 best, best_fit = candidate, fit
         if best_fit < self.config.recover:
             masks = list(colour_candidates(obs, self.obj, self.colours)) if self.colours is not None else []
@@ -225,6 +242,7 @@ class ObjectTracker:
                     registered is not None
                     and self._reachable(registered.X_CO, X_CW)
                     and self._colours_agree(obs, registered.X_CO)
+                    and self._lies_flat(registered.X_CO, X_CW)
                 ):
                     fit, judged, _ = self._judge(obs, registered.X_CO, strict=True)
                     if judged and fit > best_fit:
@@ -268,9 +286,14 @@ class ObjectTracker:
             else:
                 self.visible = visible
         self.frames += 1
-        reported_visible = self.visible
         centre = self.obj.centre_O
         jump = np.linalg.norm((X_CO[:3, :3] - X_CO_pred[:3, :3]) @ centre + X_CO[:3, 3] - X_CO_pred[:3, 3])
+        if config.hold_colours and judged and self.visible < config.colour_visible and jump > config.still_m:
+            # Mostly hidden, a flat object's colours cannot tell whether the refinement slid it along the
+            # table with what covers it (a coaster drawn 16 cm after a passing mug): it stays predicted.
+            X_CO, jump = X_CO_pred, 0.0
+            fit, judged, rendered = self._judge(obs, X_CO)
+        reported_visible = self.visible
         # A refinement that lands farther from the prediction than a hand moves an object in a frame, or
         # where the image has other colours, has slid onto something else (the phone whipping away, a
         # coaster along the table): that is a loss, not a motion.
@@ -279,7 +302,7 @@ class ObjectTracker:
             and judged
             and fit >= config.lose
             and jump <= config.max_jump_m
-            and (self.visible < config.colour_visible or self._colours_hold(obs, X_CO))
+            and (self.visible < config.colour_visible or self._colours_hold(obs, X_CO, X_CW))
         ):
             status = TRACKED
             spin_due = config.spin_every and self.frames % config.spin_every == 0 and not self.obj.symmetric_z
@@ -296,7 +319,7 @@ class ObjectTracker:
                     if judged_turned and fit_turned >= fit - 0.02:  # the turn must not fit the depth worse
                         X_CO, fit, judged, rendered = X_turned, fit_turned, judged_turned, rendered_turned
                         reported_visible = self.visible
-        elif self.status == LOST and judged and fit >= config.recover and self._colours_hold(obs, X_CO):
+        elif self.status == LOST and judged and fit >= config.recover and self._colours_hold(obs, X_CO, X_CW):
             status = REINIT
         else:
             if self.status == TRACKED:
