@@ -21,9 +21,10 @@ from spot_pipeline.geometry import invert, pose_from_quat, pose_to_quat
 from spot_pipeline.segment.detect import redetect
 from spot_pipeline.segment.match import ObjectTemplate
 from spot_pipeline.tracking.baselines import IcpTracker, PointTracker
+from spot_pipeline.tracking.config import TrackConfig, for_role
 from spot_pipeline.tracking.model import Observation, TrackedObject, nearest_depth
 from spot_pipeline.tracking.register import RegisterConfig, register
-from spot_pipeline.tracking.tracker import LOST, REINIT, ObjectTracker, TrackConfig, for_role
+from spot_pipeline.tracking.tracker import LOST, REINIT, ObjectTracker
 from spot_pipeline.tracking.tracks import POSE_COLUMNS
 
 NAME = "track"

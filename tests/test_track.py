@@ -20,11 +20,12 @@ from spot_pipeline.metrics import add, add_s, auc, mask_iou
 from spot_pipeline.render import MeshRenderer, crop_intrinsics, square_box
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.tracking.carry import let_go_index
+from spot_pipeline.tracking.config import TrackConfig
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register, standing_rotations
 from spot_pipeline.tracking.score import confidence
-from spot_pipeline.tracking.tracker import ObjectTracker, TrackConfig
+from spot_pipeline.tracking.tracker import ObjectTracker
 from stages.track import POSE_COLUMNS, load_masks
 
 INSTANCE = {"source": 2, "target": 3}

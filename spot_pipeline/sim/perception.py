@@ -11,9 +11,10 @@ from scipy.spatial.transform import Rotation
 from spot_pipeline.geometry import invert, make_pose, rotation_distance
 from spot_pipeline.sim.camera import Frame
 from spot_pipeline.sim.scene import Scene
+from spot_pipeline.tracking.config import TrackConfig, for_role
 from spot_pipeline.tracking.model import Observation, TrackedObject, nearest_depth
 from spot_pipeline.tracking.register import RegisterConfig, register, standing_rotations, viewpoint_rotations
-from spot_pipeline.tracking.tracker import TRACKED, ObjectTracker, TrackConfig, for_role
+from spot_pipeline.tracking.tracker import TRACKED, ObjectTracker
 from spot_pipeline.trajectory.canonical import average_pose, turn_upright
 
 ORACLE, PERCEPTION = "oracle", "perception"
