@@ -341,7 +341,18 @@ def _numbers(text: str | None, option: str, count: int) -> tuple[float, ...] | N
     return values
 
 
-BENCHMARKS = ("cache", "synth", "ingest", "reconstruct", "segment", "track", "export", "train", "evaluate")
+BENCHMARKS = (
+    "cache",
+    "synth",
+    "ingest",
+    "reconstruct",
+    "segment",
+    "track",
+    "export",
+    "train",
+    "predict",
+    "evaluate",
+)
 
 
 @app.command()
@@ -383,6 +394,10 @@ def bench(
 
         result = bench_export()
         Console(stderr=True).print(export_table(result))
+    elif name == "predict":
+        from spot_pipeline.bench.predict import bench_predict
+
+        result = bench_predict()
     elif name == "evaluate":
         from spot_pipeline.bench.evaluate import WORKDIR, bench_evaluate
 

@@ -8,13 +8,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import tempfile
-import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from spot_pipeline.bench.predict import predict_times_ms
 from spot_pipeline.bench.train_data import BenchData, build
 from spot_pipeline.geometry import rotation_distance
 from spot_pipeline.policy.data import Demo, Symmetry, read_dataset, read_symmetries
@@ -124,14 +124,7 @@ def score(
 
 def predict_latency_ms(policy: Policy, demo: Demo, repeats: int = 50) -> float:
     """Median wall time of one predict (batch 1, all DDIM steps)."""
-    history = demo.X_TS[[0, 0]]
-    policy.predict(history, demo.task)
-    times = []
-    for i in range(repeats):
-        started = time.perf_counter()
-        policy.predict(history, demo.task, seed=i)
-        times.append(time.perf_counter() - started)
-    return 1000 * float(np.median(times))
+    return float(np.median(predict_times_ms(policy, demo.X_TS[[0, 0]], demo.task, repeats)))
 
 
 def bench_train(
