@@ -23,7 +23,7 @@ from spot_pipeline.sim.bodies import add_object
 from spot_pipeline.sim.checks import PLACE, POUR, TaskCheck
 from spot_pipeline.sim.episode import Episode, EpisodeConfig
 from spot_pipeline.sim.evaluate import REPLAY, SPOT, EvaluateConfig, Run, run_episode
-from spot_pipeline.sim.perception import Perception, StaticPose
+from spot_pipeline.sim.perception import PERCEPTION, Perception, PerceptionConfig, StaticPose, pose_error
 from spot_pipeline.sim.robot import Panda
 from spot_pipeline.sim.scene import Scene
 from spot_pipeline.synth.tasks import TASKS, task_objects
@@ -218,5 +218,21 @@ def test_a_plate_lying_flat_is_raised_on_a_riser_and_lifted_by_its_edge(plate, m
         z0 = scene.X_WS()[2, 3]
         scene.robot.move_to(make_pose(t=[0, 0, 0.04]) @ scene.robot.X_WE(), episode.step, scene.dt)
         assert scene.X_WS()[2, 3] - z0 > 0.03  # it came up with the hand
+    finally:
+        scene.close()
+
+
+def test_the_camera_frames_the_oven_and_perception_registers_it(plate):
+    """At its usual 65 cm the camera cut the oven off at the image's corner, and its registration came
+    out 21 cm and 90° off; the camera now backs off until both objects are in view."""
+    grasps = grasping.candidates(plate.source, grasping.GraspConfig(samples=400), symmetric_z=True)
+    scene = Scene(plate, np.random.default_rng(0), grasps=grasps)
+    try:
+        scene.settle(0.3)
+        perception = Perception(scene, PerceptionConfig(mode=PERCEPTION), np.random.default_rng(0))
+        oven = perception.frame.segmentation == scene.target
+        assert oven.any() and not (oven[0].any() or oven[-1].any() or oven[:, 0].any() or oven[:, -1].any())
+        metres, degrees = pose_error(perception.estimates["target"], scene.X_WT())
+        assert metres < 0.01 and degrees < 3.0, (metres, degrees)
     finally:
         scene.close()

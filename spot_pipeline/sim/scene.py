@@ -13,12 +13,14 @@ from spot_pipeline.camera import look_at
 from spot_pipeline.geometry import invert, make_pose, pose_to_quat, transform_points
 from spot_pipeline.sim.assets import TaskAssets
 from spot_pipeline.sim.bodies import add_object, body_pose, light_urdf
-from spot_pipeline.sim.camera import CameraConfig, SimCamera
+from spot_pipeline.sim.camera import CameraConfig, SimCamera, intrinsics
 from spot_pipeline.sim.grasp import riser_height
 from spot_pipeline.sim.quiet import quiet_stdout
 from spot_pipeline.sim.robot import URDF, MotionLimits, Panda
 
 TABLE_HALF = (0.8, 0.8, 0.02)
+FRAME_MARGIN_PX = 4  # the objects the camera frames lie at least this far inside its image
+MAX_CAMERA_M = 2.0  # ... unless that takes it farther than this
 
 
 @dataclass
@@ -118,6 +120,10 @@ class Scene:
         if rng.random() < 0.5:
             side = -side
         self._middle, self._across = middle, across
+        # Every vertex of both objects as they start (the source on its riser): the camera frames them all.
+        self._vertices_W = np.concatenate(
+            [transform_points(X_WS, assets.source.vertices), transform_points(X_WT, assets.target.vertices)]
+        )
         self.robot = Panda(self.client, self._base(side), self.config.limits, light_urdf(URDF, asset_dir))
         self._face(side, move=False)
 
@@ -138,10 +144,29 @@ class Scene:
         elevation = np.radians(self.config.camera_elevation_deg)
         azimuth = np.radians(self.config.camera_azimuth_deg)
         view = np.cos(azimuth) * side + np.sin(azimuth) * self._across
-        eye = middle + self.config.camera_distance_m * (view * np.cos(elevation) + [0, 0, np.sin(elevation)])
-        self.camera = SimCamera(
-            self.client, look_at(eye, middle + [0, 0, 0.06], np.array([0.0, 0, 1])), self.config.camera
-        )
+        centre = middle + [0, 0, 0.06]
+        direction = view * np.cos(elevation) + [0, 0, np.sin(elevation)]
+        distance = self.config.camera_distance_m
+        # Farther back where both objects would not be in view as they start: an oven cut off by the
+        # image's corner was registered 20 cm and 90° off.
+        while not self._in_view(look_at(middle + distance * direction, centre, np.array([0.0, 0, 1]))):
+            if distance > MAX_CAMERA_M:
+                break
+            distance *= 1.05
+        X_WC = look_at(middle + distance * direction, centre, np.array([0.0, 0, 1]))
+        self.camera = SimCamera(self.client, X_WC, self.config.camera)
+
+    def _in_view(self, X_WC: np.ndarray) -> bool:
+        """Whether every vertex of both objects, as they start, projects FRAME_MARGIN_PX inside the image
+        of a camera at X_WC."""
+        c = self.config.camera
+        p_C = transform_points(invert(X_WC), self._vertices_W)  # (N, 3)
+        if (p_C[:, 2] <= 0).any():
+            return False
+        uv = p_C @ intrinsics(c.width, c.height, c.fov_y_deg).T
+        uv = uv[:, :2] / uv[:, 2:]
+        inside = (uv >= FRAME_MARGIN_PX) & (uv <= np.array([c.width, c.height]) - 1 - FRAME_MARGIN_PX)
+        return bool(inside.all())
 
     def switch_sides(self) -> None:
         """Move the robot (and the camera) to the other side of the source–target line."""
