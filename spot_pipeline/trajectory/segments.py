@@ -66,7 +66,7 @@ def find_segments(
     world) leans from where it points then. A turn about that axis is the estimate of a near-symmetric
     object (a mug whose handle the hand uncovers, a plant) changing its mind, not the object moving."""
     config = config or SegmentConfig()
-    still_target, pace_target = _still(X_TS, fps, config)
+    still_target, _ = _still(X_TS, fps, config)
     excursions = _excursions(X_TS, still_target, round(config.excursion_s * fps), config)
     still_target |= excursions
     segments, start, n = [], 0, len(X_WS)
@@ -78,9 +78,10 @@ def find_segments(
         before = np.nonzero(still_world[start:moved])[0]
         grasp = start + (int(before[-1]) if len(before) else 0)
         rest_start, rest_end = _release(X_TS, X_WS, up_W, still_target, moved, fps, config)
-        release = min(_settled(X_TS, X_WS, up_W, rest_start, rest_end, excursions, config), rest_end - 1)
+        rest, up_S = _rest_and_up(X_TS, X_WS, up_W, rest_start, rest_end, config)
+        release = min(_settled(X_TS, rest, up_S, rest_start, rest_end, excursions, config), rest_end - 1)
         # Still slowing down: on to where the pace reaches the rest's own noise.
-        pace_target = _settling_pace(X_TS, X_WS, up_W, rest_start, rest_end, fps, config)
+        pace_target = _settling_pace(X_TS, rest, up_S, fps, config)
         floor = max(
             NOISE_MARGIN
             * float(np.median(pace_target[max(rest_end - config.rest_frames, rest_start) : rest_end])),
@@ -126,18 +127,11 @@ def _along_departure(X: np.ndarray, start: int, moved: int, config: SegmentConfi
 
 
 def _settling_pace(
-    X: np.ndarray,
-    X_WS: np.ndarray,
-    up_W: np.ndarray,
-    start: int,
-    end: int,
-    fps: float,
-    config: SegmentConfig,
+    X: np.ndarray, rest: np.ndarray, up_S: np.ndarray, fps: float, config: SegmentConfig
 ) -> np.ndarray:
     """(N,) the speed in the target frame relative to the still threshold, with motion across the world's
-    up at the rest [start, end) weighed as much less as settle_m is less than settle_across_m: a set-down
-    ends in height, and the estimate of a let-go object drifts sideways."""
-    rest, up_S = _rest_and_up(X, X_WS, up_W, start, end, config)
+    up at the rest (its pose and up axis from `_rest_and_up`) weighed as much less as settle_m is less
+    than settle_across_m: a set-down ends in height, and the estimate of a let-go object drifts sideways."""
     up_T = rest[:3, :3] @ up_S  # (3,)
     offset = X[:, :3, 3] - rest[:3, 3]  # (N, 3)
     rise = offset @ up_T
@@ -220,17 +214,16 @@ def _rest_and_up(
 
 def _settled(
     X: np.ndarray,
-    X_WS: np.ndarray,
-    up_W: np.ndarray,
+    rest: np.ndarray,
+    up_S: np.ndarray,
     start: int,
     end: int,
     excursions: np.ndarray,
     config: SegmentConfig,
 ) -> int:
     """The first frame of the rest [start, end) from which the poses, excursions aside, stay within
-    settle_m in height, settle_across_m across and settle_deg of tilt of where the rest ends: a slow
-    last drop is still motion."""
-    rest, up_S = _rest_and_up(X, X_WS, up_W, start, end, config)
+    settle_m in height, settle_across_m across and settle_deg of tilt of where the rest ends (its pose and
+    up axis from `_rest_and_up`): a slow last drop is still motion."""
     up_T = rest[:3, :3] @ up_S  # (3,) the world's up in the target frame
     offset = X[start:end, :3, 3] - rest[:3, 3]  # (M, 3)
     rise = offset @ up_T
