@@ -149,11 +149,10 @@ class Scene:
         distance = self.config.camera_distance_m
         # Farther back where both objects would not be in view as they start: an oven cut off by the
         # image's corner was registered 20 cm and 90° off.
-        while not self._in_view(look_at(middle + distance * direction, centre, np.array([0.0, 0, 1]))):
-            if distance > MAX_CAMERA_M:
-                break
-            distance *= 1.05
         X_WC = look_at(middle + distance * direction, centre, np.array([0.0, 0, 1]))
+        while not self._in_view(X_WC) and distance <= MAX_CAMERA_M:
+            distance *= 1.05
+            X_WC = look_at(middle + distance * direction, centre, np.array([0.0, 0, 1]))
         self.camera = SimCamera(self.client, X_WC, self.config.camera)
 
     def _in_view(self, X_WC: np.ndarray) -> bool:

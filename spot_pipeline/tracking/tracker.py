@@ -144,8 +144,9 @@ class ObjectTracker:
     def _colours_hold(self, obs: Observation, X_CO: np.ndarray, X_CW: np.ndarray) -> bool:
         """Whether a tracked pose's colours agree with the image and it lies as flat as it did, when the
         config asks for it."""
-        flat_ok = self._lies_flat(X_CO, X_CW)
-        return not self.config.hold_colours or (flat_ok and self._colours_agree(obs, X_CO))
+        if not self.config.hold_colours:
+            return True
+        return self._lies_flat(X_CO, X_CW) and self._colours_agree(obs, X_CO)
 
     def _lies_flat(self, X_CO: np.ndarray, X_CW: np.ndarray) -> bool:
         """For a flat object (hold_colours), whether the pose's z axis points where it did: on a table it

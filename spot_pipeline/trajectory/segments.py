@@ -71,10 +71,11 @@ def find_segments(
     still_target |= excursions
     segments, start, n = [], 0, len(X_WS)
     while start < n - config.rest_frames:
-        moved = _first_moved(X_WS, start, up_W, excursions, config)
+        rest_W = average_pose(X_WS[start : start + config.rest_frames])  # where the source rests at start
+        moved = _first_moved(X_WS, start, rest_W, up_W, excursions, config)
         if moved is None:
             break
-        still_world, _ = _still(_along_departure(X_WS, start, moved, config), fps, config)
+        still_world, _ = _still(_along_departure(X_WS, rest_W[:3, 3], moved, config), fps, config)
         before = np.nonzero(still_world[start:moved])[0]
         grasp = start + (int(before[-1]) if len(before) else 0)
         rest_start, rest_end = _release(X_TS, X_WS, up_W, still_target, moved, fps, config)
@@ -111,12 +112,11 @@ def _still(X: np.ndarray, fps: float, config: SegmentConfig) -> tuple[np.ndarray
     return out, pace
 
 
-def _along_departure(X: np.ndarray, start: int, moved: int, config: SegmentConfig) -> np.ndarray:
-    """Poses (N, 4, 4) moved only along the way the source left its rest at start (to where it is at
+def _along_departure(X: np.ndarray, rest: np.ndarray, moved: int, config: SegmentConfig) -> np.ndarray:
+    """Poses (N, 4, 4) moved only along the way the source left its rest position (3,) (to where it is at
     `moved`), so that the grasp's speed is the departure's: the estimate of an object under a closing
     hand jitters sideways by millimetres while the object itself has not begun to move. A departure
     that is mostly a tilt has no such way; then the poses are kept as they are."""
-    rest = average_pose(X[start : start + config.rest_frames])[:3, 3]
     way = X[moved, :3, 3] - rest
     if np.linalg.norm(way) < config.move_m / 2:
         return X
@@ -132,13 +132,9 @@ def _settling_pace(
     """(N,) the speed in the target frame relative to the still threshold, with motion across the world's
     up at the rest (its pose and up axis from `_rest_and_up`) weighed as much less as settle_m is less
     than settle_across_m: a set-down ends in height, and the estimate of a let-go object drifts sideways."""
-    up_T = rest[:3, :3] @ up_S  # (3,)
-    offset = X[:, :3, 3] - rest[:3, 3]  # (N, 3)
-    rise = offset @ up_T
+    up_T, rise, across = _rise_and_across(X, rest, up_S)
     weighed = X.copy()
-    weighed[:, :3, 3] = rise[:, None] * up_T + (offset - rise[:, None] * up_T) * (
-        config.settle_m / config.settle_across_m
-    )
+    weighed[:, :3, 3] = rise[:, None] * up_T + across * (config.settle_m / config.settle_across_m)
     linear, _ = speeds(weighed, fps, SPEED_WINDOW)
     return linear / config.still_m_s
 
@@ -165,12 +161,16 @@ def _excursions(X: np.ndarray, still: np.ndarray, longest: int, config: SegmentC
 
 
 def _first_moved(
-    X: np.ndarray, start: int, up_W: np.ndarray, excursions: np.ndarray, config: SegmentConfig
+    X: np.ndarray,
+    start: int,
+    rest: np.ndarray,
+    up_W: np.ndarray,
+    excursions: np.ndarray,
+    config: SegmentConfig,
 ) -> int | None:
-    """First frame after start that lies surely away from the rest pose at start (world poses X): moved
-    move_m, or tilted move_deg (a turn about the up axis is the estimate of a near-symmetric object),
-    outside the excursions (N,) of the estimate after a leaving hand."""
-    rest = average_pose(X[start : start + config.rest_frames])
+    """First frame after start that lies surely away from the rest pose (4, 4) at start (world poses X):
+    moved move_m, or tilted move_deg (a turn about the up axis is the estimate of a near-symmetric
+    object), outside the excursions (N,) of the estimate after a leaving hand."""
     metres = np.linalg.norm(X[start:, :3, 3] - rest[:3, 3], axis=1)
     degrees = np.degrees(axis_lean(X[start:, :3, :3], rest[:3, :3].T @ up_W, up_W))
     moved = np.nonzero(((metres > config.move_m) | (degrees > config.move_deg)) & ~excursions[start:])[0]
@@ -212,6 +212,17 @@ def _rest_and_up(
     return average_pose(X[last]), average_pose(X_WS[last])[:3, :3].T @ up_W
 
 
+def _rise_and_across(
+    X: np.ndarray, rest: np.ndarray, up_S: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The world's up in the target frame (3,) at the rest pose (4, 4) whose up axis is up_S (3,), and
+    how far poses X (M, 4, 4) lie from that rest along it (M,) and across it (M, 3)."""
+    up_T = rest[:3, :3] @ up_S
+    offset = X[:, :3, 3] - rest[:3, 3]  # (M, 3)
+    rise = offset @ up_T
+    return up_T, rise, offset - rise[:, None] * up_T
+
+
 def _settled(
     X: np.ndarray,
     rest: np.ndarray,
@@ -224,10 +235,8 @@ def _settled(
     """The first frame of the rest [start, end) from which the poses, excursions aside, stay within
     settle_m in height, settle_across_m across and settle_deg of tilt of where the rest ends (its pose and
     up axis from `_rest_and_up`): a slow last drop is still motion."""
-    up_T = rest[:3, :3] @ up_S  # (3,) the world's up in the target frame
-    offset = X[start:end, :3, 3] - rest[:3, 3]  # (M, 3)
-    rise = offset @ up_T
-    across = np.linalg.norm(offset - rise[:, None] * up_T, axis=1)
+    up_T, rise, across = _rise_and_across(X[start:end], rest, up_S)
+    across = np.linalg.norm(across, axis=1)
     degrees = np.degrees(axis_lean(X[start:end, :3, :3], up_S, up_T))
     away = (
         (np.abs(rise) > config.settle_m) | (across > config.settle_across_m) | (degrees > config.settle_deg)
