@@ -14,7 +14,15 @@ from spot_pipeline.bench.train import pose_error, tilt_ok
 from spot_pipeline.dataset.native import META_FILE
 from spot_pipeline.errors import InputError
 from spot_pipeline.policy.conv import SameConv1d
-from spot_pipeline.policy.data import Normaliser, Symmetry, end_labels, make_samples, read_symmetries
+from spot_pipeline.policy.data import (
+    Normaliser,
+    Symmetry,
+    end_labels,
+    ends_where_it_began,
+    make_samples,
+    read_symmetries,
+    seen_start,
+)
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.flat import FlatUnet
 from spot_pipeline.policy.network import NetworkConfig
@@ -41,16 +49,14 @@ def test_the_flat_unet_matches_the_layered_one():
     x, steps, cond = torch.randn(3, 4, 9), torch.tensor([0, 40, 90]), torch.randn(3, 12)
     with torch.inference_mode():
         expected = unet(x, steps, cond)
-        films = flat.expand_films(unet.films(steps, cond))
-        torch.testing.assert_close(flat(x, films), expected, atol=1e-5, rtol=1e-5)
-
-
-def test_step_and_condition_films_add_up_to_the_films():
-    unet = ConditionalUnet1D(9, 12, (16, 32, 48), 5, 16)
-    steps, cond = torch.tensor([0, 40, 90]), torch.randn(3, 12)
-    step_parts, cond_parts = unet.step_films(steps), unet.cond_films(cond)
-    for film, s, c in zip(unet.films(steps, cond), step_parts, cond_parts, strict=True):
-        torch.testing.assert_close(film, s + c)
+        torch.testing.assert_close(flat(x, flat.films(steps, cond)), expected, atol=1e-5, rtol=1e-5)
+        # The step and condition parts add up to the layered network's FiLM vectors, each channel's
+        # repeated over its block's length.
+        expected_films = [
+            f.repeat_interleave(b.length, dim=1)
+            for f, b in zip(unet.films(steps, cond), flat.blocks(), strict=True)
+        ]
+        torch.testing.assert_close(flat.films(steps, cond), torch.cat(expected_films, dim=1))
 
 
 @pytest.mark.parametrize("prediction", ["epsilon", "sample"])
@@ -65,6 +71,17 @@ def test_ddim_with_an_exact_denoiser_recovers_the_sample(prediction):
         return (x_t - a.sqrt() * x0) / (1 - a).sqrt() if prediction == "epsilon" else x0
 
     torch.testing.assert_close(ddim.sample(exact, torch.randn(2, 4, 9)), x0, atol=1e-4, rtol=0)
+
+
+def test_the_start_is_seen_by_its_position_and_only_where_the_task_ends_there():
+    obs = torch.randn(2, 3, 9)
+    seen = seen_start(obs, torch.tensor([True, False]))
+    torch.testing.assert_close(seen[:, 1:], obs[:, 1:])
+    torch.testing.assert_close(seen[0, 0, :3], obs[0, 0, :3])  # a kettle put back where it stood
+    torch.testing.assert_close(seen[1, 0, :3], torch.zeros(3))  # a mug put on a coaster
+    torch.testing.assert_close(seen[:, 0, 3:], torch.tensor([[1.0, 0, 0, 0, 1, 0]] * 2))
+    pour, mug = synthetic_demos("pour-water", 2, seed=1), synthetic_demos("mug-on-coaster", 2, seed=1)
+    assert ends_where_it_began(pour) and not ends_where_it_began(mug)
 
 
 def test_poses_survive_normalisation():
@@ -87,7 +104,14 @@ def test_samples_at_keyframes_are_what_a_rollout_sees():
         samples.future[i], demo.X_TS[keys[3:7]] if len(keys) >= 7 else samples.future[i]
     )
     np.testing.assert_allclose(samples.obs[0], demo.X_TS[[0, 0]])
-    np.testing.assert_allclose(samples.future[-1], np.repeat(demo.X_TS[-1:], 4, axis=0))  # stays at the end
+    # Between keyframes a frame is seen as at the nearer one: just past keys[j] as at keys[j], just
+    # short of keys[j + 1] as at it (its next target the keyframe after, not the one it all but is).
+    j = next(j for j in range(1, len(keys) - 2) if keys[j + 1] - keys[j] >= 4)
+    a, b = keys[j] + 1, keys[j + 1] - 1
+    np.testing.assert_allclose(samples.obs[a], demo.X_TS[[keys[j - 1], a]])
+    np.testing.assert_allclose(samples.future[a, 0], demo.X_TS[keys[j + 1]])
+    np.testing.assert_allclose(samples.obs[b], demo.X_TS[[keys[j], b]])
+    np.testing.assert_allclose(samples.future[b, 0], demo.X_TS[keys[j + 2]])
     labels = end_labels(demo)
     assert labels[-1] == 1 and labels[: keys[-2]].sum() == 0
     # Observing the start too, every sample begins with the episode's first pose.
@@ -173,6 +197,8 @@ def test_checkpoint_round_trip_and_batched_predict(mug_policy, tmp_path):
     policy, train_demos, _ = mug_policy
     policy.save(tmp_path / "policy.safetensors")
     loaded = Policy.load(tmp_path)
+    # A mug set down on a coaster does not end where it began: the start is not observed at all.
+    assert loaded.returns == {"mug-on-coaster": False} and not loaded.config.network.observe_start
     history = np.stack([d.X_TS[[0, 0]] for d in train_demos[:3]])  # (3, 2, 4, 4)
     future, end = loaded.predict(history, "mug-on-coaster", seed=5)
     assert future.shape == (3, 4, 4, 4) and end.shape == (3,)

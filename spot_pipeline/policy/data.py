@@ -53,6 +53,26 @@ class Symmetry:
         return self.target_z or self.target_turn
 
 
+RETURN_M = 0.03  # a task whose demos end this close to where they started, in the median, ends where it began
+
+
+def ends_where_it_began(demos: list[Demo], within_m: float = RETURN_M) -> bool:
+    """Whether a task's demos put the source back where it stood (in the target's frame)."""
+    gaps = [np.linalg.norm(d.X_TS[-1, :3, 3] - d.X_TS[0, :3, 3]) for d in demos]
+    return bool(np.median(gaps) <= within_m)
+
+
+def seen_start(obs: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
+    """Encoded observations (B, observed, 9) whose first pose is the episode's start, as the networks
+    see them: the start's position where the sample's task ends where it began (`returns`, (B,)), the
+    range's middle elsewhere, and the identity's rotation always. Where the task ends does not depend
+    on the start, a start the demos did not cover would otherwise stay unfamiliar all episode long;
+    and 8 demos sample the start's turn too sparsely for a network to interpolate."""
+    position = obs[:, 0, :3] * returns[:, None].to(obs.dtype)
+    identity = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=obs.dtype).expand(len(obs), 6)
+    return torch.cat([torch.cat([position, identity], dim=-1)[:, None], obs[:, 1:]], dim=1)
+
+
 def rotation_z(angle: torch.Tensor) -> torch.Tensor:
     """(B,) angles → (B, 4, 4) turns about z."""
     c, s = angle.cos(), angle.sin()
@@ -220,22 +240,28 @@ def end_labels(demo: Demo, within_m: float = 0.005, within_deg: float = 5.0) -> 
 def make_samples(
     demos: list[Demo], tasks: list[str], horizon: int, n_obs: int, observe_start: bool = False
 ) -> Samples:
-    """One sample per frame: history = the episode's first frame (with observe_start), the n_obs − 1
-    keyframes before the frame and the frame itself; the targets = the H keyframes after it. At a
-    keyframe this is exactly what a rollout sees."""
+    """One sample per frame, seen as at its nearest keyframe (in time): history = the episode's first
+    frame (with observe_start), the n_obs − 1 keyframes before that keyframe and the frame itself; the
+    targets = the H keyframes after it. At a keyframe this is exactly what a rollout sees.
+
+    A frame just short of a keyframe is taken as at it, not as before it: its pose is all but the
+    keyframe's, and were its next target that keyframe, the network would learn, at the keyframes
+    where a rollout stands, the average of a step of nothing and a whole step, and creep."""
     parts: dict[str, list] = {k: [] for k in ("obs", "start", "future", "end", "stage", "task")}
     for demo in demos:
         keys = demo.keyframes
         frames = np.arange(len(demo.X_TS))
-        before = np.searchsorted(keys, frames, side="left")  # keyframes strictly before each frame
-        history = before[:, None] - np.arange(n_obs - 1, 0, -1)[None]  # (T, n_obs − 1)
+        later = np.searchsorted(keys, frames, side="left")  # the first keyframe at or after each frame
+        earlier = np.clip(later - 1, 0, None)
+        nearer_earlier = (frames - keys[earlier] < keys[later] - frames) & (later > 0)
+        anchor = np.where(nearer_earlier, earlier, later)  # (T,) index into keys
+        history = anchor[:, None] - np.arange(n_obs - 1, 0, -1)[None]  # (T, n_obs − 1)
         history_frames = keys[np.clip(history, 0, None)]
         history_frames[history < 0] = 0  # before the first keyframe: the start pose again
         obs_frames = np.concatenate([history_frames, frames[:, None]], axis=1)  # (T, n_obs)
         if observe_start:
             obs_frames = np.concatenate([np.zeros_like(frames)[:, None], obs_frames], axis=1)
-        after = np.searchsorted(keys, frames, side="right")
-        future_frames = keys[np.clip(after[:, None] + np.arange(horizon)[None], 0, len(keys) - 1)]
+        future_frames = keys[np.clip(anchor[:, None] + 1 + np.arange(horizon)[None], 0, len(keys) - 1)]
         parts["obs"].append(demo.X_TS[obs_frames])
         parts["start"].append(np.repeat(demo.X_TS[:1], len(frames), axis=0))
         parts["future"].append(demo.X_TS[future_frames])

@@ -20,9 +20,11 @@ class NetworkConfig:
 
     horizon: int = 4  # future keyframes predicted
     n_obs: int = 2  # poses observed: the previous keyframe(s) and the current pose
-    # ... and the episode's first pose: a kettle is put back where it stood, which the last two poses
-    # no longer show, and a pose that is still the start is not the end.
-    observe_start: bool = False
+    # ... and where the episode started, for a task whose demos end where they began (a kettle put
+    # back where it stood, which the last two poses no longer show): the start's position alone (its
+    # turn says nothing of where the task ends), for other tasks nothing (`data.seen_start`); and only
+    # in a network trained on such a task (`train` turns it off otherwise).
+    observe_start: bool = True
     # A symmetric target's samples are turned so that the episode's start lies on +x, a direction that
     # stays put along the episode. Facing the current pose instead is undefined as it nears the axis,
     # where a mug is set down: there the turn swings with the noise and the last approach is learnt

@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 
 from spot_pipeline.errors import InputError
 from spot_pipeline.policy import language
-from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turns
+from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turns, seen_start
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.flat import FlatUnet
 from spot_pipeline.policy.network import POSE_DIM, NetworkConfig, PolicyNetwork
@@ -55,7 +55,16 @@ class PolicyConfig:
         """From `dataclasses.asdict` output."""
         # A checkpoint from before the start pose was observed did without it.
         return cls(
-            **{**d, "network": NetworkConfig(**{"observe_start": False, "face_start": False, **d["network"]})}
+            **{
+                **d,
+                "network": NetworkConfig(
+                    **{
+                        "observe_start": False,
+                        "face_start": False,
+                        **d["network"],
+                    }
+                ),
+            }
         )
 
 
@@ -81,16 +90,19 @@ class Policy:
         embeddings: np.ndarray,
         meta: dict | None = None,
         symmetries: dict[str, Symmetry] | None = None,
+        returns: dict[str, bool] | None = None,
     ) -> None:
         self.network = network.eval()
         self.symmetries = dict(symmetries or {})  # task name → Symmetry
+        self.returns = dict(returns or {})  # task name → whether its demos end where they began
         self.config = config
         self.normaliser = normaliser
         self.tasks = dict(tasks)  # task name → description, in training order
         self._embeddings = {d: e for d, e in zip(tasks.values(), embeddings, strict=True)}
         self.meta = meta or {}
         self.ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
-        self._flat: tuple[int, FlatUnet, list[torch.Tensor]] | None = None
+        self._flat: tuple[int, FlatUnet, torch.Tensor] | None = None
+        self._unet_parameters: list[torch.Tensor] | None = None
 
     # --- persistence ---------------------------------------------------------------------------
 
@@ -107,6 +119,7 @@ class Policy:
             "normaliser": json.dumps(self.normaliser.to_dict()),
             "tasks": json.dumps(self.tasks),
             "symmetries": json.dumps({k: dataclasses.asdict(v) for k, v in self.symmetries.items()}),
+            "returns_to_start": json.dumps(self.returns),
             "meta": json.dumps(self.meta),
         }
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -142,6 +155,7 @@ class Policy:
             embeddings,
             json.loads(metadata["meta"]),
             {k: Symmetry(**v) for k, v in json.loads(metadata.get("symmetries", "{}")).items()},
+            json.loads(metadata.get("returns_to_start", "{}")),
         )
 
     # --- inference -----------------------------------------------------------------------------
@@ -181,17 +195,22 @@ class Policy:
         start = torch.from_numpy(h[:, 0])
         turn, turn_now = facing_turns(start, poses[:, -1], symmetric, self.config.network.face_start)
         encoded = [self.normaliser.encode(X[:, None] @ poses).float() for X in (turn, turn_now)]
+        if self.config.network.observe_start:
+            returns = torch.tensor([self.returns.get(self._task_name(t), False) for t in tasks])
+            encoded = [seen_start(e, returns.expand(len(e))) for e in encoded]
         return encoded[0], encoded[1], turn
 
-    def _flat_unet(self) -> tuple[FlatUnet, list[torch.Tensor]]:
-        """The flattened UNet and each block's FiLM part from every inference step (S, 2·C·T), made
+    def _flat_unet(self) -> tuple[FlatUnet, torch.Tensor]:
+        """The flattened UNet and the FiLM parts from every inference step (S, Σ 2·C·T), made
         again when the weights have changed (an optimiser step or a load updates them in place)."""
         unet = self.network.unet
-        version = sum(p._version for p in unet.parameters())
+        if self._unet_parameters is None:  # walking the modules for them costs as much as a UNet pass
+            self._unet_parameters = list(unet.parameters())
+        version = sum(p._version for p in self._unet_parameters)
         if self._flat is None or self._flat[0] != version:
             flat = FlatUnet(unet, self.config.network.horizon, POSE_DIM)
             steps = torch.tensor(self.ddim.timesteps())
-            self._flat = (version, flat, flat.expand_films(unet.step_films(steps)))
+            self._flat = (version, flat, flat.step_films(steps))
         return self._flat[1], self._flat[2]
 
     def predict(
@@ -219,12 +238,11 @@ class Policy:
         net = self.network
         cond = net.condition(obs, lang, stages)  # (B, G)
         flat, step_parts = self._flat_unet()
-        cond_parts = flat.expand_films(net.unet.cond_films(cond))  # (B, 2·C·T) per block
+        films = flat.cond_films(cond)[None] + step_parts[:, None]  # (S, B, Σ 2·C·T): every step's at once
         order = {t: i for i, t in enumerate(self.ddim.timesteps())}
 
         def denoise(x: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-            i = order[int(steps[0])]
-            return flat(x, [c + s[i] for c, s in zip(cond_parts, step_parts, strict=True)])
+            return flat(x, films[order[int(steps[0])]])
 
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         noise = torch.randn((B, self.config.network.horizon, 9), generator=generator)

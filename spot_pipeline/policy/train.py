@@ -4,6 +4,7 @@ warmed-up cosine schedule, an EMA of the weights, pose-noise and symmetry augmen
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,9 +20,11 @@ from spot_pipeline.policy.data import (
     Normaliser,
     Samples,
     Symmetry,
+    ends_where_it_began,
     facing_turns,
     make_samples,
     rotation_z,
+    seen_start,
 )
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.network import NetworkConfig, PolicyNetwork
@@ -139,7 +142,14 @@ def train(
     tasks = {d.task: d.description for d in demos}
     names = list(tasks)
     embeddings = language.embed([tasks[n] for n in names])  # (n_tasks, 384)
-    net = config.network
+    returns = {n: ends_where_it_began([d for d in demos if d.task == n]) for n in names}
+    # The start is observed only where a task needs it: a network that never uses it is better off
+    # without it (on the plant, with its slot held constant, one held-out start of 4 failed in both
+    # seeds tried, and none without it).
+    net = dataclasses.replace(
+        config.network, observe_start=config.network.observe_start and any(returns.values())
+    )
+    config = dataclasses.replace(config, network=net)
     samples = make_samples(demos, names, net.horizon, net.n_obs, net.observe_start)
     target_faced = torch.tensor([symmetries.get(n, Symmetry()).faced for n in names])[samples.task]
     source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[samples.task]
@@ -151,8 +161,16 @@ def train(
         torch.manual_seed(config.seed)
         generator = torch.Generator().manual_seed(config.seed)
         network = PolicyNetwork(config.network)
+        sample_returns = torch.tensor([returns[n] for n in names])[samples.task]  # (N,) bool
         history = _optimise(
-            network, samples, embeddings, normaliser, (target_faced, source_z), config, generator, on_step
+            network,
+            samples,
+            embeddings,
+            normaliser,
+            (target_faced, source_z, sample_returns),
+            config,
+            generator,
+            on_step,
         )
     finally:
         torch.use_deterministic_algorithms(deterministic)
@@ -167,11 +185,12 @@ def train(
         embeddings,
         meta,
         {n: symmetries.get(n, Symmetry()) for n in names},
+        returns,
     )
     return policy, history
 
 
-def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, config, generator, on_step):
+def _optimise(network, samples: Samples, embeddings, normaliser, per_sample, config, generator, on_step):
     ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
     obs_all = torch.from_numpy(samples.obs)  # (N, observed, 4, 4)
     future_all = torch.from_numpy(samples.future)  # (N, H, 4, 4)
@@ -180,7 +199,8 @@ def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, 
     stage_all = torch.from_numpy(samples.stage)
     task_all = torch.from_numpy(samples.task)
     lang_all = torch.from_numpy(embeddings)[task_all]  # (N, 384)
-    target_faced, source_z = turns_about_z  # (N,) bool each: the sample's target is faced, source symmetric
+    # (N,) bool each: the sample's target is faced, its source symmetric, its task ends where it began
+    target_faced, source_z, returns = per_sample
     positives = float(end_all.sum())
     pos_weight = config.end_pos_weight
     if pos_weight is None:
@@ -217,6 +237,8 @@ def _optimise(network, samples: Samples, embeddings, normaliser, turns_about_z, 
         )
         obs_v, future_v, obs_now_v = (normaliser.encode(X).float() for X in (obs, future, obs_now))
         # (B, n, 9), (B, H, 9), (B, n, 9)
+        if config.network.observe_start:
+            obs_v, obs_now_v = seen_start(obs_v, returns[idx]), seen_start(obs_now_v, returns[idx])
         lang, stage = lang_all[idx], stage_all[idx]
         noise = torch.randn(future_v.shape, generator=generator)
         t = torch.randint(0, config.train_steps, (len(idx),), generator=generator)

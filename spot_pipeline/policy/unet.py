@@ -96,22 +96,6 @@ class ConditionalUnet1D(nn.Module):
         cond = torch.cat([self.step_embedding(step), global_cond], dim=-1)  # (B, step_dim + G)
         return [b.film(cond) for b in self.blocks()]
 
-    def step_films(self, step: torch.Tensor) -> list[torch.Tensor]:
-        """Each block's FiLM vector from the diffusion step alone, (S, 2·C) per block.
-
-        Mish acts per element and the FiLM layer is linear, so a FiLM vector is a part from the step
-        plus a part from the condition (`cond_films`): at inference the step part is the same for
-        every prediction and the condition part the same for every denoising step."""
-        e = nn.functional.mish(self.step_embedding(step))  # (S, step_dim)
-        n = e.shape[-1]
-        return [e @ b.film[1].weight[:, :n].T for b in self.blocks()]
-
-    def cond_films(self, global_cond: torch.Tensor) -> list[torch.Tensor]:
-        """Each block's FiLM vector from the condition alone (bias included), (B, 2·C) per block."""
-        g = nn.functional.mish(global_cond)  # (B, G)
-        n = self.step_embedding.dim
-        return [nn.functional.linear(g, b.film[1].weight[:, n:], b.film[1].bias) for b in self.blocks()]
-
     def forward(
         self,
         x: torch.Tensor,
