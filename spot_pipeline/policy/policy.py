@@ -54,18 +54,8 @@ class PolicyConfig:
     def from_dict(cls, d: dict) -> PolicyConfig:
         """From `dataclasses.asdict` output."""
         # A checkpoint from before the start pose was observed did without it.
-        return cls(
-            **{
-                **d,
-                "network": NetworkConfig(
-                    **{
-                        "observe_start": False,
-                        "face_start": False,
-                        **d["network"],
-                    }
-                ),
-            }
-        )
+        network = {"observe_start": False, "face_start": False, **d["network"]}
+        return cls(**{**d, "network": NetworkConfig(**network)})
 
 
 @dataclass
