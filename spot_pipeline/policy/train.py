@@ -54,6 +54,10 @@ class TrainConfig:
     # that has never seen that mistakes a kettle being lifted for one being put back.
     noise_m: float = 0.005
     end_pos_weight: float | None = None  # BCE weight of end-state positives; None: balance the classes
+    # The end-state classifier learns from a handful of positives a demo (its last few frames), and at
+    # the UNet's 1e-4 its held-out end poses stayed at 0.88-0.94, under the 0.95 that fires; its own
+    # rate (it shares no weights with the rest) lets it reach that within the same steps.
+    end_lr: float = 1e-3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -209,8 +213,14 @@ def _optimise(network, samples: Samples, embeddings, normaliser, per_sample, con
 
     per_epoch = math.ceil(len(samples) / config.batch_size)
     steps = config.epochs * per_epoch if config.epochs else config.steps
+    classifier = list(network.classifier.parameters())
+    rest = [p for n, p in network.named_parameters() if not n.startswith("classifier.")]
     optimiser = torch.optim.AdamW(
-        network.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay, fused=True
+        [{"params": rest}, {"params": classifier, "lr": config.end_lr}],
+        lr=config.lr,
+        betas=config.betas,
+        weight_decay=config.weight_decay,
+        fused=True,
     )
 
     def schedule(step: int) -> float:
