@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from spot_pipeline.cli import app
 from spot_pipeline.errors import InputError
-from spot_pipeline.geometry import invert, make_pose, transform_points
+from spot_pipeline.geometry import invert, make_pose, rotation_distance, transform_points
 from spot_pipeline.policy.data import Symmetry
 from spot_pipeline.sim import grasp as grasping
 from spot_pipeline.sim.assets import TaskAssets
@@ -220,6 +220,20 @@ def test_a_plate_lying_flat_is_raised_on_a_riser_and_lifted_by_its_edge(plate, m
         assert scene.X_WS()[2, 3] - z0 > 0.03  # it came up with the hand
     finally:
         scene.close()
+
+
+def test_a_symmetric_sources_demo_paths_start_in_the_turn_it_stands_in(plate, mug):
+    assert plate.symmetry.source_z and not mug.symmetry.source_z
+    turned = plate.starts[0] @ make_pose(Rotation.from_rotvec([0.0, 0.0, 2.0]).as_matrix())
+    for path in [plate.nearest_path(turned), *plate.keyframe_paths(0.0, turned)]:
+        assert np.degrees(rotation_distance(path[0, :3, :3], turned[:3, :3])) < 1.0
+    path, demo = plate.nearest_path(turned), plate.demos[0]
+    np.testing.assert_allclose(path[:, :3, 3], demo.X_TS[demo.keyframes, :3, 3])  # the same places
+    # Each keyframe is the demo's turned about the source's own axis: the plate tilts as it did.
+    lean = np.einsum("kij,j->ki", path[:, :3, :3], [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(lean, np.einsum("kij,j->ki", demo.X_TS[demo.keyframes, :3, :3], [0, 0, 1.0]))
+    mug_turned = mug.starts[0] @ make_pose(Rotation.from_rotvec([0.0, 0.0, 2.0]).as_matrix())
+    np.testing.assert_array_equal(mug.nearest_path(mug_turned), mug.nearest_path(mug.starts[0]))
 
 
 def test_the_camera_frames_the_oven_and_perception_registers_it(plate):

@@ -10,9 +10,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from spot_pipeline.dataset.native import FRAMES_FILE, META_FILE
 from spot_pipeline.errors import InputError
+from spot_pipeline.geometry import make_pose
 from spot_pipeline.policy.data import Demo, Symmetry, read_dataset, read_symmetries
 from spot_pipeline.sim.grasp import TargetSurface
 from spot_pipeline.tracking.tracks import poses_from_columns
@@ -55,16 +57,28 @@ class TaskAssets:
         """The target's sampled surface, for grasp clearance (computed once per task)."""
         return TargetSurface.of(self.target)
 
-    def keyframe_paths(self, raised_m: float = 0.0) -> list[np.ndarray]:
+    def keyframe_paths(self, raised_m: float = 0.0, X_TS: np.ndarray | None = None) -> list[np.ndarray]:
         """Per demo (K, 4, 4) its keyframes; for a source starting raised_m above the table (on a riser),
-        without those it passed on its way up below that height."""
-        return [self._rising(d.X_TS[d.keyframes], raised_m) for d in self.demos]
+        without those it passed on its way up below that height; for a source symmetric about its axis
+        standing at X_TS, turned about that axis to start in its turn (`_in_turn`)."""
+        return [self._in_turn(self._rising(d.X_TS[d.keyframes], raised_m), X_TS) for d in self.demos]
 
     def nearest_path(self, X_TS: np.ndarray, raised_m: float = 0.0) -> np.ndarray:
         """(K, 4, 4) the keyframes of the demo that started nearest to X_TS, as in keyframe_paths."""
         starts = self.starts[:, :3, 3] + raised_m * self.up_T
         nearest = self.demos[int(np.argmin(np.linalg.norm(starts - X_TS[:3, 3], axis=1)))]
-        return self._rising(nearest.X_TS[nearest.keyframes], raised_m)
+        return self._in_turn(self._rising(nearest.X_TS[nearest.keyframes], raised_m), X_TS)
+
+    def _in_turn(self, path: np.ndarray, X_TS: np.ndarray | None) -> np.ndarray:
+        """A symmetric source's tracked turn about its axis is arbitrary, and a policy trained with that
+        symmetry keeps the turn it observes: a demo's path as such a source standing at X_TS would follow
+        it, turned about its axis so that the path starts in the source's turn. Without this, a grasp is
+        judged (and a replay carried out) with the hand where the demo's arbitrary turn put it: on the
+        plate's side towards the oven in one demo and away from it in the next."""
+        if X_TS is None or not self.symmetry.source_z or not len(path):
+            return path
+        R = path[0, :3, :3].T @ X_TS[:3, :3]  # the turn from the path's start to X_TS, in the source frame
+        return path @ make_pose(Rotation.from_rotvec([0.0, 0.0, np.arctan2(R[1, 0], R[0, 0])]).as_matrix())
 
     def _rising(self, path: np.ndarray, raised_m: float) -> np.ndarray:
         if raised_m <= 0:

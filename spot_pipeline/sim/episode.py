@@ -3,15 +3,17 @@ the end state fires; release, settle, judge."""
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
-from spot_pipeline.geometry import invert, make_pose, pose_to_quat
+from spot_pipeline.geometry import invert, make_pose, pose_to_quat, transform_points
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.sim import grasp as grasping
+from spot_pipeline.sim import push as pushing
 from spot_pipeline.sim.bodies import set_body_pose
 from spot_pipeline.sim.checks import Outcome, TaskCheck
 from spot_pipeline.sim.perception import Perception, PerceptionConfig, pose_error
@@ -41,9 +43,12 @@ class EpisodeConfig:
     tracking_error_m: float = 0.02  # an estimate off by more than this while acting is a tracking failure
     tracking_error_deg: float = 15.0
     pregrasp_m: float = 0.08
+    transit_m: float = 0.15  # the hand comes down to the pregrasp pose from this far above it
+    grasp_limits: tuple[int, ...] = (300, 1500)  # the best-ranked grasps searched, then more of them
     retreat_m: float = 0.1
     settle_s: float = 1.0
     weld: bool = False  # debugging only: weld the source to the hand instead of holding it by friction
+    push: pushing.PushConfig | None = field(default_factory=pushing.PushConfig)  # None: never push
     seed: int = 0
 
 
@@ -58,12 +63,13 @@ class EpisodeResult:
     end_fired: bool
     sim_seconds: float
     grasp_width: float = 0.0
-    true_X_TS: list = field(default_factory=list)  # (4, 4) per control tick while held
+    true_X_TS: list = field(default_factory=list)  # (4, 4) per control tick while held or pushed
     estimated_X_TS: list = field(default_factory=list)
     predictions: list = field(default_factory=list)  # (H, 4, 4) source-in-target per policy step
     max_tracking_error_m: float = 0.0
     max_tracking_error_deg: float = 0.0
     slipped: tuple[float, float] = (0.0, 0.0)  # the slip reached (degrees, metres)
+    pushes: int = 0  # pushes the rest of the way, after the hand could follow the source no further
     note: str = ""
 
 
@@ -75,6 +81,8 @@ class Episode:
         self.rng = np.random.default_rng(config.seed)
         self.result = EpisodeResult(None, False, None, 0, False, 0.0)
         self.held = False
+        self.pushing = False  # the source let go and pushed the rest of the way
+        self.grasp: grasping.Grasp | None = None
         self.log_every = max(round(1 / (15.0 * scene.dt)), 1)
         self.ticks = 0
         self.on_frame = None  # optional hook (ticks) for recordings
@@ -89,7 +97,7 @@ class Episode:
         self.perception.tick()
         self.ticks += 1
         if self.ticks % self.log_every == 0:
-            if self.held:
+            if self.held or self.pushing:
                 X_WS_est, X_WT_est = (
                     self.perception.poses() if self.config.perception.mode == "perception" else (None, None)
                 )
@@ -122,7 +130,8 @@ class Episode:
         path_X_TS = scene.assets.nearest_path(invert(X_WT) @ X_WS, scene.riser_m)
 
         def reachable(X_WE: np.ndarray, along_path: bool) -> bool:
-            poses = [X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m]), X_WE]
+            pregrasp = X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m])
+            poses = [make_pose(t=[0, 0, self.config.transit_m]) @ pregrasp, pregrasp, X_WE]
             if along_path:  # the hand must also reach the nearest demo's keyframes after its start, in turn
                 X_SE = invert(X_WS) @ X_WE
                 poses += [X_WT @ X_TS @ X_SE for X_TS in path_X_TS[1:]]
@@ -130,21 +139,25 @@ class Episode:
             return miss_m < 0.01 and miss_rad < 0.1
 
         # A grasp the arm can carry through the demonstrated motion (a kettle's pour asks the wrist to turn
-        # far), or, where none can, one it can at least pick up with.
-        for along_path in (True, False) if carry else (False,):
-            chosen = grasping.choose(
-                grasps,
-                X_WS,
-                0.0,
-                scene.assets.source,
-                scene.assets.target_surface,
-                scene.assets.keyframe_paths(scene.riser_m),
-                feasible=lambda X_WE, along=along_path: reachable(X_WE, along),
-                obstacle_W=scene.riser_W,
-            )
-            if chosen is not None:
-                break
-        return chosen
+        # far), or, where none can, one it can at least pick up with; further down the ranking only where
+        # the arm reaches none of the best.
+        paths = scene.assets.keyframe_paths(scene.riser_m, invert(X_WT) @ X_WS)
+        for limit in self.config.grasp_limits:
+            for along_path in (True, False) if carry else (False,):
+                chosen = grasping.choose(
+                    grasps,
+                    X_WS,
+                    0.0,
+                    scene.assets.source,
+                    scene.assets.target_surface,
+                    paths,
+                    feasible=lambda X_WE, along=along_path: reachable(X_WE, along),
+                    limit=limit,
+                    obstacle_W=scene.riser_W,
+                )
+                if chosen is not None:
+                    return chosen
+        return None
 
     def _grasp(
         self, X_WS: np.ndarray, X_WT: np.ndarray, grasps: list[grasping.Grasp]
@@ -154,7 +167,11 @@ class Episode:
         if chosen is None:
             return None
         X_WE = X_WS @ chosen.X_SE
-        robot.move_to(X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m]), self.step, scene.dt)
+        pregrasp = X_WE @ make_pose(t=[0, 0, -self.config.pregrasp_m])
+        # Down to the pregrasp from above it: a straight line from where the hand waits may cross the
+        # source (a rim taken from the far side: the arm swept the plate off its riser).
+        robot.move_to(make_pose(t=[0, 0, self.config.transit_m]) @ pregrasp, self.step, scene.dt)
+        robot.move_to(pregrasp, self.step, scene.dt)
         robot.move_to(X_WE, self.step, scene.dt)
         robot.grip(True, self.step, scene.dt)
         self.held = True
@@ -236,7 +253,7 @@ class Episode:
         chosen = self._grasp(X_WS, X_WT, grasps)
         if chosen is None:
             return self._finish(start_X_TS, GRASP, "no reachable grasp clears the table and the target")
-        result.grasp_width = chosen.width
+        result.grasp_width, self.grasp = chosen.width, chosen
         X_WS, X_WT = self.observe()
         X_WT_fixed = X_WT
         history = [invert(X_WT) @ X_WS]
@@ -270,6 +287,13 @@ class Episode:
                 if step and p_end > self.policy.config.end_threshold:  # judged once it has acted
                     done = True
                     break
+                if self.pushing or self._hand_blocked(future[0], X_SE):
+                    if not self._push(X_WS, X_WT, future[-1]):
+                        if self.pushing:
+                            break
+                    else:
+                        result.steps += 1
+                        continue
                 goals, X_WT_goal = future[: self.policy.config.execute], X_WT
             else:
                 if not plan:
@@ -284,12 +308,8 @@ class Episode:
                 # the frames after it are, so what is left uncorrected (an open-loop replay) still counts.
                 result.true_X_TS = result.true_X_TS[:first]
         result.end_fired = done
-        self.X_ES_released = invert(scene.robot.X_WE()) @ scene.X_WS()
-        if self.weld is not None:
-            pb.removeConstraint(self.weld, physicsClientId=scene.client)
-        scene.robot.grip(False, self.step, scene.dt, seconds=0.4)
-        self.held = False
-        self.perception.grasped(False)
+        if not self.pushing:
+            self._release()
         scene.robot.move_to(scene.robot.X_WE() @ make_pose(t=[0, 0, -c.retreat_m]), self.step, scene.dt)
         scene.settle(c.settle_s, self.step)
         failure = None
@@ -299,6 +319,76 @@ class Episode:
         ):
             failure = TRACKING
         return self._finish(start_X_TS, failure)
+
+    def _release(self) -> None:
+        scene = self.scene
+        self.X_ES_released = invert(scene.robot.X_WE()) @ scene.X_WS()
+        if self.weld is not None:
+            pb.removeConstraint(self.weld, physicsClientId=scene.client)
+            self.weld = None
+        scene.robot.grip(False, self.step, scene.dt, seconds=0.4)
+        self.held = False
+        self.perception.grasped(False)
+
+    def _hand_blocked(self, X_TS_goal: np.ndarray, X_SE: np.ndarray) -> bool:
+        """Whether the hand, holding the source at X_SE, would touch the target with the source at
+        X_TS_goal; asked only where the chosen grasp does not clear the demos all the way."""
+        if self.config.push is None or self.policy is None or self.grasp is None or self.grasp.clear >= 1.0:
+            return False
+        return grasping.hand_hits(X_TS_goal @ X_SE, self.grasp.width, self.scene.assets.target_surface)
+
+    def _push(self, X_WS: np.ndarray, X_WT: np.ndarray, X_TS_goal: np.ndarray) -> bool:
+        """Let go (the first time, where the target will hold the source up) and push the source level
+        towards X_TS_goal; False where what is left of the motion is not a push, the arm reaches no way
+        to push it, or the pushes are used up."""
+        scene, robot, c = self.scene, self.scene.robot, self.config.push
+        X_WS_goal = X_WT @ X_TS_goal
+        shift = pushing.planar_rest(X_WS, X_WS_goal, c)
+        if shift is None or self.result.pushes >= c.pushes:
+            return False
+        source, X_TS = scene.assets.source, invert(X_WT) @ X_WS
+        centre = source.center_mass if source.is_watertight else source.bounds.mean(axis=0)
+        if not self.pushing and not pushing.supported(
+            transform_points(X_TS, source.vertices),
+            transform_points(X_TS, centre[None])[0],
+            X_WT[:3, :3].T @ shift,
+            scene.assets.target_surface.points,
+            scene.assets.up_T,
+            c,
+        ):
+            return False
+        turn = self._push_turn(X_WS, shift)
+        if turn is None:
+            return False
+        if not self.pushing:
+            self._release()
+            self.pushing = True
+            robot.move_to(robot.X_WE() @ make_pose(t=[0, 0, -self.config.pregrasp_m]), self.step, scene.dt)
+            X_WS, _ = self.observe()  # let go, it settled: the push starts from where it lies now
+            shift = pushing.planar_rest(X_WS, X_WS_goal, c)
+            if shift is None:
+                return False
+        vertices_W = transform_points(X_WS, scene.assets.source.vertices)
+        above, start, end = pushing.push_poses(vertices_W, shift, c, *turn)
+        robot.move_to(make_pose(t=[0, 0, c.clear_m]) @ robot.X_WE(), self.step, scene.dt)
+        robot.move_to(above, self.step, scene.dt)
+        robot.grip(True, self.step, scene.dt, seconds=0.3)
+        for X_WE in (start, end, start):
+            robot.move_to(X_WE, self.step, scene.dt)
+        self.result.pushes += 1
+        return True
+
+    def _push_turn(self, X_WS: np.ndarray, shift: np.ndarray) -> tuple[float, float] | None:
+        """(pitch, roll) radians: the first way of holding the fingers for the push that the arm reaches
+        all along, without touching the target; None where there is none."""
+        scene, c = self.scene, self.config.push
+        vertices_W = transform_points(X_WS, scene.assets.source.vertices)
+        for pitch, roll in itertools.product(np.radians(c.pitches_deg), np.radians(c.rolls_deg)):
+            poses = pushing.push_poses(vertices_W, shift, c, pitch, roll)
+            miss_m, miss_rad = scene.robot.path_reach_error(np.stack(poses), avoid=(scene.target,))
+            if miss_m < 0.01 and miss_rad < 0.1:
+                return float(pitch), float(roll)
+        return None
 
     def _finish(self, start_X_TS: np.ndarray, failure: str | None, note: str = "") -> EpisodeResult:
         result = self.result

@@ -22,6 +22,7 @@ FINGER_THICKNESS = 0.02
 OPEN_HALF_WIDTH = 0.04
 HAND_HALF = (0.032, 0.105)
 HAND_Z = (-0.135, -0.05)
+HAND_REACH = float(np.hypot(HAND_HALF[1], HAND_Z[0]))  # from E to the hand's farthest corner
 
 
 @dataclass
@@ -51,6 +52,7 @@ class Grasp:
     X_SE: np.ndarray  # (4, 4)
     width: float
     score: float = 0.0
+    clear: float = 1.0  # the share of the demos' keyframes the hand gets through (`choose`)
 
 
 def _gripper_hits(points_E: np.ndarray, half_width, clearance: float, open_fingers: bool):
@@ -101,7 +103,6 @@ def candidates(
     hits, rays, hit_faces = mesh.ray.intersects_location(origins, -normals, multiple_hits=False)
     surface, _ = trimesh.sample.sample_surface_even(mesh, 4000, seed=seed)
     tree = cKDTree(surface)
-    reach = np.linalg.norm([HAND_HALF[1], HAND_Z[0]])
     cos_min = np.cos(np.radians(config.antipodal_deg))
     out = []
     for hit, ray, face in zip(hits, rays, hit_faces, strict=True):
@@ -110,7 +111,7 @@ def candidates(
         if not config.min_width_m <= width <= config.max_width_m or mesh.face_normals[face] @ n > -cos_min:
             continue
         centre = (p + hit) / 2
-        near = surface[tree.query_ball_point(centre, reach)]
+        near = surface[tree.query_ball_point(centre, HAND_REACH)]
         base = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
         for angle in np.linspace(0, 2 * np.pi, config.approaches, endpoint=False):
             approach = np.cos(angle) * base + np.sin(angle) * np.cross(n, base)
@@ -208,26 +209,47 @@ def choose(
     score = 2.0 * top_down - lever + 1.5 * grip
     kept = np.flatnonzero(keep)
     scored = [(float(score[i]), grasps[i]) for i in kept[np.argsort(-score[kept], kind="stable")]]
-    reach = np.linalg.norm([HAND_HALF[1], HAND_Z[0]])
     ranked = []
     known = target.shares.setdefault(hashlib.sha1(np.concatenate(paths_X_TS).tobytes()).hexdigest(), {})
     for score, g in scored[:limit]:
         key = (g.X_SE.tobytes(), g.width)
         if key not in known:
-            known[key] = _clear_share(g, paths_X_TS, corners, target, reach, config)
+            known[key] = _clear_share(g, paths_X_TS, corners, target, config)
         clear = known[key]
         ranked.append((clear, score, g))
         if clear == 1.0 and (feasible is None or feasible(X_WS @ g.X_SE)):
-            return Grasp(g.X_SE, g.width, score)
+            return Grasp(g.X_SE, g.width, score, clear)
     # No grasp clears the target all the way (a plate pushed into a slot): the one that gets furthest.
     ranked.sort(key=lambda r: (-r[0], -r[1]))
     for clear, score, g in ranked:
         if clear > 0.5 and (feasible is None or feasible(X_WS @ g.X_SE)):
-            return Grasp(g.X_SE, g.width, score)
+            return Grasp(g.X_SE, g.width, score, clear)
     return None
 
 
-def _clear_share(g, paths_X_TS, corners, target: TargetSurface, reach, config) -> float:
+def hand_hits(
+    X_TE: np.ndarray,
+    width: float,
+    target: TargetSurface,
+    config: GraspConfig | None = None,
+    corners: np.ndarray | None = None,
+) -> bool:
+    """Whether the hand closed on `width` at X_TE (in the target frame) touches the target or reaches
+    below its floor (the table)."""
+    config = config or GraspConfig()
+    corners = gripper_corners() if corners is None else corners
+    if transform_points(X_TE, corners)[:, 2].min() < target.floor + config.table_clearance_m:
+        return True
+    near = target.points[target.tree.query_ball_point(X_TE[:3, 3], HAND_REACH)]
+    return bool(
+        len(near)
+        and _gripper_hits(
+            transform_points(invert(X_TE), near), width / 2, config.clearance_m, open_fingers=False
+        )
+    )
+
+
+def _clear_share(g, paths_X_TS, corners, target: TargetSurface, config) -> float:
     """Mean over the demos of the share of their keyframes after the start (where the source stands now,
     which may not be where it stood in the demo) the hand gets through before touching the target or the
     table (1: clear throughout)."""
@@ -236,13 +258,7 @@ def _clear_share(g, paths_X_TS, corners, target: TargetSurface, reach, config) -
         X_TS = X_TS[1:]
         clear = 0
         for X in X_TS:
-            X_TE = X @ g.X_SE
-            if transform_points(X_TE, corners)[:, 2].min() < target.floor + config.table_clearance_m:
-                break
-            near = target.points[target.tree.query_ball_point(X_TE[:3, 3], reach)]
-            if len(near) and _gripper_hits(
-                transform_points(invert(X_TE), near), g.width / 2, config.clearance_m, open_fingers=False
-            ):
+            if hand_hits(X @ g.X_SE, g.width, target, config, corners):
                 break
             clear += 1
         shares.append(clear / max(len(X_TS), 1))
