@@ -288,12 +288,11 @@ class Episode:
                     done = True
                     break
                 if self.pushing or self._hand_blocked(future[0], X_SE):
-                    if not self._push(X_WS, X_WT, future[-1]):
-                        if self.pushing:
-                            break
-                    else:
+                    if self._push(X_WS, X_WT, future[-1]):
                         result.steps += 1
                         continue
+                    if self.pushing:  # let go, and nothing left to push
+                        break
                 goals, X_WT_goal = future[: self.policy.config.execute], X_WT
             else:
                 if not plan:
@@ -347,10 +346,9 @@ class Episode:
         if shift is None or self.result.pushes >= c.pushes:
             return False
         source, X_TS = scene.assets.source, invert(X_WT) @ X_WS
-        centre = source.center_mass if source.is_watertight else source.bounds.mean(axis=0)
         if not self.pushing and not pushing.supported(
             transform_points(X_TS, source.vertices),
-            transform_points(X_TS, centre[None])[0],
+            transform_points(X_TS, grasping.mass_centre(source)[None])[0],
             X_WT[:3, :3].T @ shift,
             scene.assets.target_surface.points,
             scene.assets.up_T,

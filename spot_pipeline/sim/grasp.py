@@ -83,6 +83,11 @@ def gripper_corners(half_width: float = OPEN_HALF_WIDTH) -> np.ndarray:
     return np.array([[x, y, z] for bx, by, bz in boxes for x in bx for y in by for z in bz])
 
 
+def mass_centre(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(3,) the centre of mass of a closed mesh, the middle of its bounds otherwise."""
+    return mesh.center_mass if mesh.is_watertight else mesh.bounds.mean(axis=0)
+
+
 def _frame(centre: np.ndarray, closing: np.ndarray, approach: np.ndarray) -> np.ndarray:
     y = closing / np.linalg.norm(closing)
     z = approach - y * (approach @ y)
@@ -188,7 +193,7 @@ def choose(
     if not grasps:
         return None
     down = np.array([0.0, 0.0, -1.0])
-    centre_S = source.center_mass if source.is_watertight else source.bounds.mean(axis=0)
+    centre_S = mass_centre(source)
     size = float(np.linalg.norm(source.extents))
     corners = gripper_corners()
     X_SE = np.stack([g.X_SE for g in grasps])  # (G, 4, 4)
