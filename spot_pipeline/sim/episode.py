@@ -355,7 +355,8 @@ class Episode:
             c,
         ):
             return False
-        turn = self._push_turn(X_WS, shift)
+        vertices_W = transform_points(X_WS, source.vertices)
+        turn = self._push_turn(vertices_W, shift)
         if turn is None:
             return False
         if not self.pushing:
@@ -366,7 +367,7 @@ class Episode:
             shift = pushing.planar_rest(X_WS, X_WS_goal, c)
             if shift is None:
                 return False
-        vertices_W = transform_points(X_WS, scene.assets.source.vertices)
+            vertices_W = transform_points(X_WS, source.vertices)
         above, start, end = pushing.push_poses(vertices_W, shift, c, *turn)
         robot.move_to(make_pose(t=[0, 0, c.clear_m]) @ robot.X_WE(), self.step, scene.dt)
         robot.move_to(above, self.step, scene.dt)
@@ -376,11 +377,11 @@ class Episode:
         self.result.pushes += 1
         return True
 
-    def _push_turn(self, X_WS: np.ndarray, shift: np.ndarray) -> tuple[float, float] | None:
-        """(pitch, roll) radians: the first way of holding the fingers for the push that the arm reaches
-        all along, without touching the target; None where there is none."""
+    def _push_turn(self, vertices_W: np.ndarray, shift: np.ndarray) -> tuple[float, float] | None:
+        """(pitch, roll) radians: the first way of holding the fingers for the push of the source at
+        vertices_W (N, 3) that the arm reaches all along, without touching the target; None where there
+        is none."""
         scene, c = self.scene, self.config.push
-        vertices_W = transform_points(X_WS, scene.assets.source.vertices)
         for pitch, roll in itertools.product(np.radians(c.pitches_deg), np.radians(c.rolls_deg)):
             poses = pushing.push_poses(vertices_W, shift, c, pitch, roll)
             miss_m, miss_rad = scene.robot.path_reach_error(np.stack(poses), avoid=(scene.target,))

@@ -140,7 +140,9 @@ class TargetSurface:
     points: np.ndarray  # (N, 3)
     tree: cKDTree
     floor: float  # the target's lowest z (the table, for a target standing upright)
-    shares: dict = field(default_factory=dict)  # (paths, grasp) → clear share: the same in every episode
+    # (paths, grasp) → clear share, kept for the episodes that ask again (every one, but a symmetric
+    # source's paths are turned to its start: one entry per episode then)
+    shares: dict = field(default_factory=dict)
 
     @classmethod
     def of(cls, target: trimesh.Trimesh) -> TargetSurface:
