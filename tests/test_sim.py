@@ -22,7 +22,7 @@ from spot_pipeline.sim.assets import TaskAssets
 from spot_pipeline.sim.bodies import add_object
 from spot_pipeline.sim.checks import PLACE, POUR, TaskCheck
 from spot_pipeline.sim.episode import Episode, EpisodeConfig
-from spot_pipeline.sim.evaluate import REPLAY, SPOT, EvaluateConfig, Run, run_episode
+from spot_pipeline.sim.evaluate import REPLAY, SPOT, EvaluateConfig, Run, World, run_episode, run_episodes
 from spot_pipeline.sim.perception import PERCEPTION, Perception, PerceptionConfig, StaticPose, pose_error
 from spot_pipeline.sim.robot import Panda
 from spot_pipeline.sim.scene import Scene
@@ -105,6 +105,17 @@ def test_replaying_a_demo_places_the_mug(mug, mug_grasps):
     assert result.outcome.position_error_m < 0.02 and result.outcome.final_tilt_deg < 5
 
 
+def test_episodes_in_worker_processes_are_those_run_here(mug, mug_grasps):
+    world = World({mug.task: mug}, {mug.task: TaskCheck(mug)}, {mug.task: mug_grasps}, {REPLAY: None})
+    run = Run(mug.task, REPLAY, "oracle", "none")
+    jobs = [(run, i, None) for i in range(2)]
+    here = sorted(run_episodes(world, jobs, dataclasses.replace(CONFIG, workers=1)), key=lambda r: r[1])
+    there = sorted(run_episodes(world, jobs, dataclasses.replace(CONFIG, workers=2)), key=lambda r: r[1])
+    for (_, i, a, _), (_, j, b, _) in zip(here, there, strict=True):
+        assert i == j and a.success == b.success and a.steps == b.steps
+        np.testing.assert_allclose(np.array(a.true_X_TS), np.array(b.true_X_TS), atol=1e-9)
+
+
 def test_the_policy_places_the_mug_in_closed_loop(mug, mug_grasps, mug_policy):
     policy, _, _ = mug_policy
     run = Run("mug-on-coaster", SPOT, "oracle", "none")
@@ -140,6 +151,28 @@ def test_a_static_target_is_averaged_and_a_moved_one_followed_at_once():
     np.testing.assert_array_equal(target.update(noisy(slid), trusted=False), before)
     moved = make_pose(t=[0.33, 0.1, 0.0])
     assert np.linalg.norm(target.update(noisy(moved))[:3, 3] - moved[:3, 3]) < 0.008  # no lag
+
+
+def test_a_held_grasp_ignores_one_stray_observation_and_follows_a_slip():
+    rng = np.random.default_rng(1)
+    X_SE = make_pose(t=[0.0, 0.0, 0.12])
+    grip = StaticPose(moved_m=0.006, moved_deg=4.0, persist=2)
+
+    def noisy(X):
+        turn = Rotation.from_rotvec(rng.normal(0, np.radians(1.0), 3)).as_matrix()
+        return make_pose(X[:3, :3] @ turn, X[:3, 3] + rng.normal(0, 0.002, 3))
+
+    for _ in range(12):
+        grip.update(noisy(X_SE))
+    settled = grip.mean.copy()
+    assert np.linalg.norm(settled[:3, 3] - X_SE[:3, 3]) < 0.0015
+    np.testing.assert_array_equal(grip.update(make_pose(t=[0.0, 0.01, 0.12])), settled)  # one stray
+    settled = grip.update(noisy(X_SE)).copy()
+    slipped = make_pose(Rotation.from_euler("y", 15, degrees=True).as_matrix(), [0.0, 0.0, 0.11])
+    np.testing.assert_array_equal(grip.update(noisy(slipped)), settled)  # not yet believed
+    after = grip.update(noisy(slipped))
+    m, deg = pose_error(after, slipped)
+    assert m < 0.005 and deg < 3.0  # believed on the second, from the two
 
 
 def test_the_camera_sees_the_meshes_colours(tmp_path):

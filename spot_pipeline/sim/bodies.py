@@ -12,7 +12,7 @@ import open3d as o3d
 import pybullet as pb
 import trimesh
 
-from spot_pipeline.geometry import pose_from_quat, pose_to_quat
+from spot_pipeline.geometry import invert, make_pose, pose_from_quat, pose_to_quat
 
 DENSITY_KG_M3 = 500.0  # a ceramic mug or a filled kettle, counted over its closed volume
 MASS_RANGE_KG = (0.05, 0.8)  # what a Panda carries comfortably
@@ -162,10 +162,26 @@ def mean_colour(mesh: trimesh.Trimesh) -> list[float]:
     return [*rgb.tolist(), 1.0]
 
 
+def solid(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The closed volume a mesh bounds: itself where watertight, its convex hull otherwise (a scan)."""
+    return mesh if mesh.is_watertight else mesh.convex_hull
+
+
 def mass_of(mesh: trimesh.Trimesh) -> float:
-    """A plausible mass from the closed volume (the convex hull's where the mesh is not watertight)."""
-    volume = mesh.volume if mesh.is_watertight else mesh.convex_hull.volume
-    return float(np.clip(abs(volume) * DENSITY_KG_M3, *MASS_RANGE_KG))
+    """A plausible mass from the closed volume."""
+    return float(np.clip(abs(solid(mesh).volume) * DENSITY_KG_M3, *MASS_RANGE_KG))
+
+
+def inertial_frame(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """X_OI (4, 4): the centre of mass and principal axes in the mesh frame, and the principal moments
+    (3,) (kg m²) at `mass_of`'s mass. A potted plant's weight sits in its pot, not at its base's origin,
+    and a kettle's towards its spout."""
+    body = solid(mesh)
+    axes = np.array(body.principal_inertia_vectors).T  # (3, 3): the axes as columns
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] *= -1
+    moments = body.principal_inertia_components * mass_of(mesh) / abs(body.mass)  # trimesh's density: 1
+    return make_pose(axes, body.center_mass), np.abs(moments)
 
 
 def add_object(
@@ -191,15 +207,19 @@ def add_object(
         pb.GEOM_MESH, fileName=str(visual_obj), rgbaColor=colour, physicsClientId=client
     )
     q, t = pose_to_quat(X_WO)
+    X_OI, moments = inertial_frame(mesh) if dynamic else (np.eye(4), np.zeros(3))
+    q_OI, t_OI = pose_to_quat(X_OI)
     body = pb.createMultiBody(
         baseMass=mass_of(mesh) if dynamic else 0.0,
         baseCollisionShapeIndex=collision,
         baseVisualShapeIndex=visual,
         basePosition=t.tolist(),
         baseOrientation=q.tolist(),
-        baseInertialFramePosition=[0, 0, 0],
+        baseInertialFramePosition=t_OI.tolist(),
+        baseInertialFrameOrientation=q_OI.tolist(),
         physicsClientId=client,
     )
+    extra = {"localInertiaDiagonal": moments.tolist()} if dynamic else {}
     pb.changeDynamics(
         body,
         -1,
@@ -208,18 +228,25 @@ def add_object(
         rollingFriction=0.0005,
         restitution=0.0,
         physicsClientId=client,
+        **extra,
     )
     return body
+
+
+def _X_OI(client: int, body: int) -> np.ndarray:
+    """The body's inertial frame in its mesh frame: PyBullet's base pose is that of the inertial frame."""
+    info = pb.getDynamicsInfo(body, -1, physicsClientId=client)
+    return pose_from_quat(np.array(info[4]), np.array(info[3]))
 
 
 def body_pose(client: int, body: int) -> np.ndarray:
     """(4, 4) world pose of a body's base frame (the mesh's own frame)."""
     t, q = pb.getBasePositionAndOrientation(body, physicsClientId=client)
-    return pose_from_quat(np.array(q), np.array(t))
+    return pose_from_quat(np.array(q), np.array(t)) @ invert(_X_OI(client, body))
 
 
 def set_body_pose(client: int, body: int, X_WO: np.ndarray) -> None:
     """Move a body to X_WO and stop it."""
-    q, t = pose_to_quat(X_WO)
+    q, t = pose_to_quat(X_WO @ _X_OI(client, body))
     pb.resetBasePositionAndOrientation(body, t.tolist(), q.tolist(), physicsClientId=client)
     pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)

@@ -16,7 +16,7 @@ from spot_pipeline.sim import grasp as grasping
 from spot_pipeline.sim import push as pushing
 from spot_pipeline.sim.bodies import set_body_pose
 from spot_pipeline.sim.checks import Outcome, TaskCheck
-from spot_pipeline.sim.perception import Perception, PerceptionConfig, pose_error
+from spot_pipeline.sim.perception import Perception, PerceptionConfig, StaticPose, pose_error
 from spot_pipeline.sim.robot import GRASP_LINK
 from spot_pipeline.sim.scene import Scene
 
@@ -37,8 +37,10 @@ class EpisodeConfig:
     slip_m: float = 0.01
     target_shift_m: float = 0.03
     max_steps: int = 25
-    regrasp_m: float = 0.004  # X_SE is re-estimated when the tracked grasp moved more than this
-    regrasp_deg: float = 3.0
+    # X_SE is measured afresh when two observations in a row put the grasp this far from its average
+    # (the oracle's noise alone puts one there now and then: σ 2 mm, 1° per axis)
+    regrasp_m: float = 0.006
+    regrasp_deg: float = 4.0
     measure_lift_m: float = 0.02  # the grasp X_SE is measured with the source lifted this far
     tracking_error_m: float = 0.02  # an estimate off by more than this while acting is a tracking failure
     tracking_error_deg: float = 15.0
@@ -262,7 +264,9 @@ class Episode:
                 make_pose(t=[0, 0, c.measure_lift_m]) @ scene.robot.X_WE(), self.step, scene.dt
             )
             X_WS, X_WT = self.observe()
-        X_SE = invert(X_WS) @ scene.robot.X_WE()
+        # The grasp X_SE is averaged over every observation while it holds; a slip moves it for good.
+        grip = StaticPose(c.regrasp_m, c.regrasp_deg, persist=2)
+        X_SE = grip.update(invert(X_WS) @ scene.robot.X_WE())
         done = False
         plan = list(replay_X_TS[1:]) if replay_X_TS is not None else None
         for step in range(c.max_steps):
@@ -275,11 +279,8 @@ class Episode:
                 X_TS = invert(X_WT) @ X_WS
                 if step:
                     history.append(X_TS)
-                # The grasp as the tracker now sees it: a slip shows as a change of X_SE.
-                X_SE_seen = invert(X_WS) @ scene.robot.X_WE()
-                m, deg = pose_error(X_SE_seen, X_SE)
-                if m > c.regrasp_m or deg > c.regrasp_deg:
-                    X_SE = X_SE_seen
+                # The grasp as the tracker now sees it: a slip shows as a lasting change of X_SE.
+                X_SE = grip.update(invert(X_WS) @ scene.robot.X_WE(), self.perception.trusted("source"))
                 future, p_end = self.policy.predict(
                     np.stack(history[:1] + history[-8:]), scene.assets.description, seed=c.seed + step
                 )

@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
+import os
 import time
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +54,7 @@ class EvaluateConfig:
     camera_hz: float = 7.5
     max_steps: int = 25
     record: bool = True  # a Rerun recording per episode
+    workers: int = 0  # episodes run at once, each in a process of its own (0: one per CPU core)
     weld: bool = False  # debugging only: the source welded to the hand, not held by friction
     check: CheckConfig = field(default_factory=CheckConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -126,6 +131,73 @@ def run_episode(
         scene.close()
 
 
+@dataclass
+class World:
+    """What every episode reads, loaded once per process: the tasks' assets, checks and grasps, and the
+    checkpoints of the policies by method (None: the replay baseline)."""
+
+    assets: dict[str, TaskAssets]
+    checks: dict[str, TaskCheck]
+    grasps: dict[str, list]
+    models: dict[str, Path | None]
+    policies: dict[str, Policy | None] = field(default_factory=dict)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "policies": {}}  # a worker loads its own from the checkpoints
+
+    def policy(self, method: str) -> Policy | None:
+        """The method's policy, loaded at first use."""
+        if method not in self.policies:
+            model = self.models.get(method)
+            self.policies[method] = Policy.load(model) if model is not None else None
+        return self.policies[method]
+
+    def episode(self, run: Run, index: int, config: EvaluateConfig, record: Path | None):
+        """(run, index, result, wall seconds) of one episode."""
+        started = time.perf_counter()
+        task = run.task
+        policy = self.policy(run.method)
+        result = run_episode(
+            self.assets[task], self.checks[task], self.grasps[task], policy, run, index, config, record
+        )
+        return run, index, result, time.perf_counter() - started
+
+
+_world: World | None = None  # a worker process's
+
+
+def _start_worker(world: World) -> None:
+    global _world
+    _world = world
+
+
+def _worker_episode(run: Run, index: int, config: EvaluateConfig, record: Path | None):
+    return _world.episode(run, index, config, record)
+
+
+def run_episodes(world: World, jobs: list, config: EvaluateConfig) -> Iterator[tuple]:
+    """Each job's (run, index, result, wall seconds), as they finish: in this process, or in `workers`
+    processes at once (episodes are independent: each scene depends only on its seed and index)."""
+    workers = config.workers or len(os.sched_getaffinity(0))
+    workers = min(workers, len(jobs))
+    if workers <= 1:
+        for run, i, record in jobs:
+            yield world.episode(run, i, config, record if config.record else None)
+        return
+    # Spawned, not forked: a fork would inherit torch's thread pool and PyBullet's state mid-use.
+    context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=(world,))
+    try:
+        futures = [
+            pool.submit(_worker_episode, run, i, config, record if config.record else None)
+            for run, i, record in jobs
+        ]
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
 def summarise(results: list[EpisodeResult]) -> dict:
     """Success, failure shares and constraint figures of one cell."""
     n = len(results)
@@ -176,22 +248,26 @@ def evaluate(
     grasps = {
         t: grasping.candidates(assets[t].source, symmetric_z=assets[t].symmetry.source_z) for t in names
     }
-    policies = {SPOT: policy, POINT_TRACKING: baseline, REPLAY: None}
+    world = World(
+        assets,
+        checks,
+        grasps,
+        {SPOT: model, POINT_TRACKING: baseline_model, REPLAY: None},
+        {SPOT: policy, POINT_TRACKING: baseline, REPLAY: None},
+    )
     started = time.perf_counter()
-    cells, seconds = {}, {}
-    jobs = [(run, i) for run in runs for i in range(config.episodes)]
-    for run, i in progress.track(jobs, total=len(jobs), unit="episodes", description="evaluate"):
-        t0 = time.perf_counter()
-        record = (
-            out / "episodes" / run.task / f"{run.method}-{run.mode}-{run.perturbation}-{i:03d}.rrd"
-            if config.record
-            else None
-        )
-        result = run_episode(
-            assets[run.task], checks[run.task], grasps[run.task], policies[run.method], run, i, config, record
-        )
-        cells.setdefault(run, []).append(result)
-        seconds[run] = seconds.get(run, 0.0) + time.perf_counter() - t0
+    cells: dict[Run, dict[int, EpisodeResult]] = {}
+    seconds: dict[Run, float] = {}
+    jobs = [
+        (run, i, out / "episodes" / run.task / f"{run.method}-{run.mode}-{run.perturbation}-{i:03d}.rrd")
+        for run in runs
+        for i in range(config.episodes)
+    ]
+    finished = run_episodes(world, jobs, config)
+    for run, i, result, wall in progress.track(finished, len(jobs), "episodes", "evaluate"):
+        cells.setdefault(run, {})[i] = result
+        seconds[run] = seconds.get(run, 0.0) + wall
+    cells = {run: [cells[run][i] for i in sorted(cells[run])] for run in runs if run in cells}
     table = []
     for run, results in cells.items():
         table.append({**dataclasses.asdict(run), **summarise(results), "wall_s": round(seconds[run], 1)})

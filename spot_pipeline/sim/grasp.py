@@ -13,6 +13,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import invert, make_pose, transform_points
+from spot_pipeline.sim.bodies import solid
 
 # The gripper in its grasp frame E (z out of the fingers, fingers closing along y), from the
 # pybullet_data Panda: finger pads 2.4 cm wide and 6 cm long ending 1.1 cm past E, the hand behind.
@@ -84,8 +85,8 @@ def gripper_corners(half_width: float = OPEN_HALF_WIDTH) -> np.ndarray:
 
 
 def mass_centre(mesh: trimesh.Trimesh) -> np.ndarray:
-    """(3,) the centre of mass of a closed mesh, the middle of its bounds otherwise."""
-    return mesh.center_mass if mesh.is_watertight else mesh.bounds.mean(axis=0)
+    """(3,) the centre of mass, as the simulator places it."""
+    return solid(mesh).center_mass
 
 
 def _frame(centre: np.ndarray, closing: np.ndarray, approach: np.ndarray) -> np.ndarray:

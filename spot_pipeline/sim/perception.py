@@ -57,12 +57,14 @@ def pose_error(X_a: np.ndarray, X_b: np.ndarray, symmetric_z: bool = False) -> t
 
 class StaticPose:
     """A pose averaged over its observations since it last moved, as the canonicalize stage averages a
-    static target: the target frame's noise, which a lever arm multiplies, averages out, while a moved
-    target is followed at once."""
+    static target: the target frame's noise, which a lever arm multiplies, averages out. A move is
+    believed once `persist` observations in a row lie off the average (1: at once, as a moved target is
+    followed; 2 for a grasp, which one noisy observation would otherwise shift)."""
 
-    def __init__(self, moved_m: float, moved_deg: float) -> None:
-        self.moved_m, self.moved_deg = moved_m, moved_deg
+    def __init__(self, moved_m: float, moved_deg: float, persist: int = 1) -> None:
+        self.moved_m, self.moved_deg, self.persist = moved_m, moved_deg, persist
         self.seen: list[np.ndarray] = []
+        self.off: list[np.ndarray] = []  # the observations off the average since the last one on it
         self.mean: np.ndarray | None = None
 
     def update(self, X: np.ndarray, trusted: bool = True) -> np.ndarray:
@@ -73,7 +75,11 @@ class StaticPose:
         if self.mean is not None:
             m, deg = pose_error(X, self.mean)
             if m > self.moved_m or deg > self.moved_deg:
-                self.seen = []
+                self.off.append(X)
+                if len(self.off) < self.persist:
+                    return self.mean
+                self.seen, X = self.off[:-1], self.off[-1]
+            self.off = []
         self.seen.append(X)
         self.mean = average_pose(np.stack(self.seen))
         return self.mean
