@@ -233,7 +233,7 @@ def add_object(
     return body
 
 
-def _X_OI(client: int, body: int) -> np.ndarray:
+def inertial_pose(client: int, body: int) -> np.ndarray:
     """The body's inertial frame in its mesh frame: PyBullet's base pose is that of the inertial frame."""
     info = pb.getDynamicsInfo(body, -1, physicsClientId=client)
     return pose_from_quat(np.array(info[4]), np.array(info[3]))
@@ -242,11 +242,11 @@ def _X_OI(client: int, body: int) -> np.ndarray:
 def body_pose(client: int, body: int) -> np.ndarray:
     """(4, 4) world pose of a body's base frame (the mesh's own frame)."""
     t, q = pb.getBasePositionAndOrientation(body, physicsClientId=client)
-    return pose_from_quat(np.array(q), np.array(t)) @ invert(_X_OI(client, body))
+    return pose_from_quat(np.array(q), np.array(t)) @ invert(inertial_pose(client, body))
 
 
 def set_body_pose(client: int, body: int, X_WO: np.ndarray) -> None:
     """Move a body to X_WO and stop it."""
-    q, t = pose_to_quat(X_WO @ _X_OI(client, body))
+    q, t = pose_to_quat(X_WO @ inertial_pose(client, body))
     pb.resetBasePositionAndOrientation(body, t.tolist(), q.tolist(), physicsClientId=client)
     pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)

@@ -14,7 +14,7 @@ from spot_pipeline.geometry import invert, make_pose, pose_to_quat, transform_po
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.sim import grasp as grasping
 from spot_pipeline.sim import push as pushing
-from spot_pipeline.sim.bodies import set_body_pose
+from spot_pipeline.sim.bodies import inertial_pose, set_body_pose
 from spot_pipeline.sim.checks import Outcome, TaskCheck
 from spot_pipeline.sim.perception import Perception, PerceptionConfig, StaticPose, pose_error
 from spot_pipeline.sim.robot import GRASP_LINK
@@ -37,10 +37,10 @@ class EpisodeConfig:
     slip_m: float = 0.01
     target_shift_m: float = 0.03
     max_steps: int = 25
-    # X_SE is measured afresh when two observations in a row put the grasp this far from its average
-    # (the oracle's noise alone puts one there now and then: σ 2 mm, 1° per axis)
-    regrasp_m: float = 0.006
-    regrasp_deg: float = 4.0
+    # X_SE is measured afresh when two observations in a row put the grasp this far from its average:
+    # past the tracker's error on a held object (up to 1.5 cm and 9° at times), short of a slip's
+    regrasp_m: float = 0.01
+    regrasp_deg: float = 6.0
     measure_lift_m: float = 0.02  # the grasp X_SE is measured with the source lifted this far
     tracking_error_m: float = 0.02  # an estimate off by more than this while acting is a tracking failure
     tracking_error_deg: float = 15.0
@@ -179,8 +179,9 @@ class Episode:
         self.held = True
         self.perception.grasped(True)
         if self.config.weld:
-            X_ES = invert(robot.X_WE()) @ scene.X_WS()
-            q, t = pose_to_quat(invert(X_ES))
+            # PyBullet's constraint frames are in the base's inertial frame, not the mesh's.
+            X_EI = invert(robot.X_WE()) @ scene.X_WS() @ inertial_pose(scene.client, scene.source)
+            q, t = pose_to_quat(invert(X_EI))
             self.weld = pb.createConstraint(
                 robot.body,
                 GRASP_LINK,
@@ -276,11 +277,15 @@ class Episode:
                 self.X_ES_grasped = invert(scene.robot.X_WE()) @ scene.X_WS()  # a slip is no drop
             X_WS, X_WT = self.observe()
             if plan is None:
+                if not self.pushing:
+                    # The grasp as the tracker now sees it: a slip shows as a lasting change of X_SE.
+                    X_SE = grip.update(invert(X_WS) @ scene.robot.X_WE())
+                    # The held source is where the hand holds it (the arm knows its own pose): an
+                    # observation's noise is averaged into X_SE rather than jolting the pose seen.
+                    X_WS = scene.robot.X_WE() @ invert(X_SE)
                 X_TS = invert(X_WT) @ X_WS
                 if step:
                     history.append(X_TS)
-                # The grasp as the tracker now sees it: a slip shows as a lasting change of X_SE.
-                X_SE = grip.update(invert(X_WS) @ scene.robot.X_WE(), self.perception.trusted("source"))
                 future, p_end = self.policy.predict(
                     np.stack(history[:1] + history[-8:]), scene.assets.description, seed=c.seed + step
                 )
