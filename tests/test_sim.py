@@ -25,7 +25,7 @@ from spot_pipeline.sim.episode import Episode, EpisodeConfig
 from spot_pipeline.sim.evaluate import REPLAY, SPOT, EvaluateConfig, Run, World, run_episode, run_episodes
 from spot_pipeline.sim.perception import PERCEPTION, Perception, PerceptionConfig, StaticPose, pose_error
 from spot_pipeline.sim.robot import Panda
-from spot_pipeline.sim.scene import Scene
+from spot_pipeline.sim.scene import Scene, start_turns
 from spot_pipeline.synth.tasks import TASKS, task_objects
 
 
@@ -55,6 +55,22 @@ def mug() -> TaskAssets:
 @pytest.fixture(scope="module")
 def mug_grasps(mug) -> list:
     return grasping.candidates(mug.source, grasping.GraspConfig(samples=500))
+
+
+def test_a_start_is_turned_only_as_far_as_the_demos_starts_reach(mug):
+    assert start_turns(mug, 0, 0.3) == (-0.3, 0.3)  # a coaster looks the same all round
+
+    def started_at(demo, degrees):
+        X_TS = demo.X_TS.copy()
+        X_TS[0, :3, 3] = 0.4 * np.array([np.cos(np.radians(degrees)), np.sin(np.radians(degrees)), 0.0])
+        return dataclasses.replace(demo, X_TS=X_TS)
+
+    azimuths = [170.0, -175.0, -150.0]  # 15° and 40° apart across the ±180° seam
+    oven_like = dataclasses.replace(
+        mug, symmetry=Symmetry(), demos=[started_at(d, a) for d, a in zip(mug.demos, azimuths, strict=False)]
+    )
+    turns = [np.degrees(start_turns(oven_like, pick, 0.3)) for pick in range(3)]
+    np.testing.assert_allclose(turns, [[0.0, 17.19], [-15.0, 17.19], [-17.19, 0.0]], atol=0.01)
 
 
 def test_grasps_pinch_the_mesh_between_the_fingers(mug, mug_grasps):
@@ -173,6 +189,10 @@ def test_a_held_grasp_ignores_one_stray_observation_and_follows_a_slip():
     after = grip.update(noisy(slipped))
     m, deg = pose_error(after, slipped)
     assert m < 0.005 and deg < 3.0  # believed on the second, from the two
+    sudden = StaticPose(moved_m=0.006, moved_deg=4.0, persist=2, jump=2.0)
+    sudden.update(noisy(X_SE))
+    m, deg = pose_error(sudden.update(noisy(slipped)), slipped)
+    assert m < 0.005 and deg < 3.0  # a slip far past the noise is believed at once
 
 
 def test_the_camera_sees_the_meshes_colours(tmp_path):

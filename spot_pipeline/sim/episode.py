@@ -37,8 +37,9 @@ class EpisodeConfig:
     slip_m: float = 0.01
     target_shift_m: float = 0.03
     max_steps: int = 25
-    # X_SE is measured afresh when two observations in a row put the grasp this far from its average:
-    # past the tracker's error on a held object (up to 1.5 cm and 9° at times), short of a slip's
+    # X_SE is measured afresh when two observations in a row put the grasp this far from its average
+    # (past the tracker's error on a held object: up to 1.5 cm and 9° at times), or one twice as far
+    # (a slip: 1 cm and 15°)
     regrasp_m: float = 0.01
     regrasp_deg: float = 6.0
     measure_lift_m: float = 0.02  # the grasp X_SE is measured with the source lifted this far
@@ -266,7 +267,7 @@ class Episode:
             )
             X_WS, X_WT = self.observe()
         # The grasp X_SE is averaged over every observation while it holds; a slip moves it for good.
-        grip = StaticPose(c.regrasp_m, c.regrasp_deg, persist=2)
+        grip = StaticPose(c.regrasp_m, c.regrasp_deg, persist=2, jump=2.0)
         X_SE = grip.update(invert(X_WS) @ scene.robot.X_WE())
         done = False
         plan = list(replay_X_TS[1:]) if replay_X_TS is not None else None

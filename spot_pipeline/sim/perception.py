@@ -59,10 +59,11 @@ class StaticPose:
     """A pose averaged over its observations since it last moved, as the canonicalize stage averages a
     static target: the target frame's noise, which a lever arm multiplies, averages out. A move is
     believed once `persist` observations in a row lie off the average (1: at once, as a moved target is
-    followed; 2 for a grasp, which one noisy observation would otherwise shift)."""
+    followed; 2 for a grasp, which one stray observation would otherwise shift), or at once where one
+    lies `jump` times as far off (a slip, larger than any error of the tracker's)."""
 
-    def __init__(self, moved_m: float, moved_deg: float, persist: int = 1) -> None:
-        self.moved_m, self.moved_deg, self.persist = moved_m, moved_deg, persist
+    def __init__(self, moved_m: float, moved_deg: float, persist: int = 1, jump: float = np.inf) -> None:
+        self.moved_m, self.moved_deg, self.persist, self.jump = moved_m, moved_deg, persist, jump
         self.seen: list[np.ndarray] = []
         self.off: list[np.ndarray] = []  # the observations off the average since the last one on it
         self.mean: np.ndarray | None = None
@@ -76,9 +77,10 @@ class StaticPose:
             m, deg = pose_error(X, self.mean)
             if m > self.moved_m or deg > self.moved_deg:
                 self.off.append(X)
-                if len(self.off) < self.persist:
+                far = m > self.jump * self.moved_m or deg > self.jump * self.moved_deg
+                if len(self.off) < self.persist and not far:
                     return self.mean
-                self.seen, X = self.off[:-1], self.off[-1]
+                self.seen, X = ([] if far else self.off[:-1]), self.off[-1]
             self.off = []
         self.seen.append(X)
         self.mean = average_pose(np.stack(self.seen))

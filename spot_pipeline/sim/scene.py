@@ -47,6 +47,21 @@ def upright(up_O: np.ndarray) -> np.ndarray:
     return rotation.as_matrix()
 
 
+def start_turns(assets: TaskAssets, pick: int, limit: float) -> tuple[float, float]:
+    """The turns (radians) about the target's up axis that keep demo `pick`'s start among the demos'
+    starts (within `limit`): any turn where the target looks, or counts, the same all round (a vase, a
+    mug poured into), otherwise only as far as the demos' own starts reach around the target."""
+    if assets.symmetry.faced:
+        return -limit, limit
+    up = assets.up_T / np.linalg.norm(assets.up_T)
+    across = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    across /= np.linalg.norm(across)
+    p = assets.starts[:, :3, 3]
+    azimuth = np.arctan2(p @ np.cross(up, across), p @ across)
+    offsets = np.angle(np.exp(1j * (azimuth - azimuth[pick])))  # wrapped to (-π, π]
+    return max(-limit, float(offsets.min())), min(limit, float(offsets.max()))
+
+
 def _yaw(angle: float) -> np.ndarray:
     return Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
 
@@ -77,11 +92,12 @@ class Scene:
         X_WT = make_pose(R_WT)
         X_WT[2, 3] = -transform_points(X_WT, assets.target.vertices)[:, 2].min()
         # The source starts where a demo's source started, relative to the target, jittered.
-        X_TS0 = assets.starts[rng.integers(len(assets.starts))]
+        pick = rng.integers(len(assets.starts))
+        X_TS0 = assets.starts[pick]
         up_T = assets.up_T
-        turn = make_pose(
-            Rotation.from_rotvec(up_T * rng.uniform(-1, 1) * self.config.placement_turn_rad).as_matrix()
-        )
+        low, high = start_turns(assets, pick, self.config.placement_turn_rad)
+        angle = low + (high - low) * (rng.uniform(-1, 1) + 1) / 2
+        turn = make_pose(Rotation.from_rotvec(up_T * angle).as_matrix())
         shift = rng.uniform(-1, 1, 3) * self.config.placement_shift_m
         shift -= up_T * (shift @ up_T)
         X_TS = turn @ make_pose(t=shift) @ X_TS0
