@@ -166,6 +166,7 @@ def evaluate(
         None, "--dataset", help="Dataset folder(s) with the meshes and demos (default: the model's)."
     ),
     set_: list[str] = typer.Option(None, "--set", help="An evaluation parameter: evaluate.PARAM=VALUE."),
+    workers: int = typer.Option(0, "--workers", help="Episodes run at once (0: one per CPU core)."),
 ) -> None:
     """Run the policy in closed loop on a simulated Franka Panda; write a table, a chart and recordings."""
     from spot_pipeline.params import build_params
@@ -187,7 +188,8 @@ def evaluate(
     params = build_params(Params, "evaluate", [("--set", values)])
     model_dir = model if model.is_dir() else model.parent
     out = out or model_dir.parent / "eval"
-    report = run_evaluation(model, out, config_of(params), tasks or None, datasets or None, baseline)
+    config = dataclasses.replace(config_of(params), workers=workers)
+    report = run_evaluation(model, out, config, tasks or None, datasets or None, baseline)
     for row in report["overall"]:
         console.print(
             f"{row['method']:>14} {row['mode']:>10} {row['perturbation']:>11}: "
