@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 from pathlib import Path
 
@@ -28,8 +29,14 @@ def _mesh_digest(mesh: trimesh.Trimesh) -> str:
     return h.hexdigest()[:16]
 
 
+def _scratch(path: Path) -> Path:
+    """A temporary name beside `path`, this process's own: evaluation workers may write the same cached
+    file at once, and each moves its finished copy into place."""
+    return path.with_name(f"{path.stem}.{os.getpid()}.tmp{path.suffix}")
+
+
 def _write_obj(mesh: trimesh.Trimesh, path: Path) -> None:
-    tmp = path.with_suffix(".tmp.obj")
+    tmp = _scratch(path)
     trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(tmp)
     tmp.replace(path)
 
@@ -78,15 +85,17 @@ def _write_visual(mesh: trimesh.Trimesh, path: Path) -> None:
     uv = np.stack([(texel % side + 0.5) / side, 1.0 - (texel // side + 0.5) / side], axis=1)
     stem = path.name.removesuffix(".obj")
     png, mtl = path.with_name(f"{stem}.png"), path.with_name(f"{stem}.mtl")
-    tmp_png = png.with_suffix(".tmp.png")
+    tmp_png = _scratch(png)
     cv2.imwrite(str(tmp_png), texture.reshape(side, side, 3)[..., ::-1])
     tmp_png.replace(png)
-    mtl.write_text(f"newmtl skin\nKa 1 1 1\nKd 1 1 1\nmap_Kd {png.name}\n")
+    tmp_mtl = _scratch(mtl)
+    tmp_mtl.write_text(f"newmtl skin\nKa 1 1 1\nKd 1 1 1\nmap_Kd {png.name}\n")
+    tmp_mtl.replace(mtl)
     lines = [f"mtllib {mtl.name}", "usemtl skin"]
     lines += [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in np.asarray(mesh.vertices)]
     lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
     lines += [f"f {a}/{t} {b}/{t} {c}/{t}" for (a, b, c), t in zip(faces + 1, texel + 1, strict=True)]
-    tmp = path.with_suffix(".tmp.obj")
+    tmp = _scratch(path)
     tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(path)
 
@@ -111,7 +120,7 @@ def mesh_files(mesh: trimesh.Trimesh, folder: Path, pieces: bool) -> tuple[Path,
         return obj, visual, obj
     hulls = folder / f"{digest}.vhacd.obj"
     if not hulls.is_file():
-        tmp = hulls.with_suffix(".tmp.obj")
+        tmp = _scratch(hulls)
         # Resolution and depth enough to keep a mug's cavity and a plant's pot apart from its leaves.
         pb.vhacd(str(obj), str(tmp), str(folder / f"{digest}.vhacd.log"), resolution=200000, depth=12)
         tmp.replace(hulls)
@@ -147,7 +156,7 @@ def light_urdf(urdf: Path, folder: Path, visual_faces: int = ROBOT_VISUAL_FACES)
         text,
         flags=re.S,
     )
-    tmp = out.with_suffix(".tmp")
+    tmp = _scratch(out)
     tmp.write_text(text)
     tmp.replace(out)
     return out
