@@ -176,22 +176,20 @@ def _worker_episode(run: Run, index: int, config: EvaluateConfig, record: Path |
 
 
 def run_episodes(world: World, jobs: list, config: EvaluateConfig) -> Iterator[tuple]:
-    """Each job's (run, index, result, wall seconds), as they finish: in this process, or in `workers`
-    processes at once (episodes are independent: each scene depends only on its seed and index)."""
+    """For jobs (run, index, recording path or None), each one's (run, index, result, wall seconds) as
+    it finishes: in this process, or in `workers` processes at once (episodes are independent: each
+    scene depends only on its seed and index)."""
     workers = config.workers or len(os.sched_getaffinity(0))
     workers = min(workers, len(jobs))
     if workers <= 1:
         for run, i, record in jobs:
-            yield world.episode(run, i, config, record if config.record else None)
+            yield world.episode(run, i, config, record)
         return
     # Spawned, not forked: a fork would inherit torch's thread pool and PyBullet's state mid-use.
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=(world,))
     try:
-        futures = [
-            pool.submit(_worker_episode, run, i, config, record if config.record else None)
-            for run, i, record in jobs
-        ]
+        futures = [pool.submit(_worker_episode, run, i, config, record) for run, i, record in jobs]
         for future in as_completed(futures):
             yield future.result()
     finally:
@@ -258,8 +256,11 @@ def evaluate(
     started = time.perf_counter()
     cells: dict[Run, dict[int, EpisodeResult]] = {}
     seconds: dict[Run, float] = {}
+    folder = out / "episodes"
     jobs = [
-        (run, i, out / "episodes" / run.task / f"{run.method}-{run.mode}-{run.perturbation}-{i:03d}.rrd")
+        (run, i, folder / run.task / f"{run.method}-{run.mode}-{run.perturbation}-{i:03d}.rrd")
+        if config.record
+        else (run, i, None)
         for run in runs
         for i in range(config.episodes)
     ]
