@@ -59,6 +59,20 @@ def test_the_flat_unet_matches_the_layered_one():
         torch.testing.assert_close(flat.films(steps, cond), torch.cat(expected_films, dim=1))
 
 
+def test_the_flat_unet_with_8_bit_weights_stays_within_2_percent_of_the_layered_one():
+    """Per-row scaled 8-bit weights (and a first layer padded to the kernel's multiple of 32)."""
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(9, 12, (64, 128, 192), 5, 32).eval()
+    x, steps, cond = torch.randn(3, 4, 9), torch.tensor([0, 40, 90]), torch.randn(3, 12)
+    with torch.inference_mode():
+        expected = unet(x, steps, cond)
+        flat = FlatUnet(unet, 4, 9, int8=True)
+        assert all(block.first.int8 and block.second.int8 for block in flat.blocks())
+        out = flat(x, flat.films(steps, cond))
+    relative = float((out - expected).norm() / expected.norm())
+    assert 1e-4 < relative < 0.02  # rounded, so not exact, but close
+
+
 @pytest.mark.parametrize("prediction", ["epsilon", "sample"])
 def test_ddim_with_an_exact_denoiser_recovers_the_sample(prediction):
     ddim = DDIM(100, 10, prediction)

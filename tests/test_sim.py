@@ -18,6 +18,7 @@ from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import invert, make_pose, rotation_distance, transform_points
 from spot_pipeline.policy.data import Symmetry
 from spot_pipeline.sim import grasp as grasping
+from spot_pipeline.sim import perturb
 from spot_pipeline.sim.assets import TaskAssets
 from spot_pipeline.sim.bodies import add_object
 from spot_pipeline.sim.checks import PLACE, POUR, TaskCheck
@@ -193,6 +194,78 @@ def test_a_held_grasp_ignores_one_stray_observation_and_follows_a_slip():
     sudden.update(noisy(X_SE))
     m, deg = pose_error(sudden.update(noisy(slipped)), slipped)
     assert m < 0.005 and deg < 3.0  # a slip far past the noise is believed at once
+
+
+def test_the_robot_is_set_up_where_it_can_carry_the_source_else_where_it_can_pick_it_up():
+    """The side the scene chose first, then the other; carrying along the demo before only picking up."""
+
+    class Sides:
+        side = 1
+
+        def switch_sides(self):
+            self.side = -self.side
+
+        def X_WS(self):
+            return np.eye(4)
+
+        X_WT = X_WS
+
+    cases = {  # (side, carry) pairs where a grasp is found → the side the robot ends on
+        frozenset({(-1, True)}): -1,
+        frozenset({(1, False), (-1, False)}): 1,
+        frozenset({(1, False), (-1, True)}): -1,
+        frozenset(): 1,
+    }
+    for found, side in cases.items():
+        episode = Episode.__new__(Episode)
+        episode.scene, episode.config = Sides(), EpisodeConfig()
+        asked = []
+
+        def choose(X_WS, X_WT, grasps, carry, limits, found=found, episode=episode, asked=asked):
+            asked.append((episode.scene.side, carry[0]))
+            assert limits == episode.config.grasp_limits[:1]  # only the best-ranked, to place it
+            return "a grasp" if asked[-1] in found else None
+
+        episode._choose = choose
+        episode._place_robot([])
+        assert episode.scene.side == side, (found, asked)
+
+
+def test_the_still_source_is_believed_as_the_average_of_the_frames_watched(mug, mug_grasps):
+    scene = Scene(mug, np.random.default_rng(3), grasps=mug_grasps)
+    try:
+        noise = PerceptionConfig("oracle", noise_m=0.005, noise_deg=3.0)
+        config = EpisodeConfig(perception=noise, watch_frames=12)
+        episode = Episode(scene, TaskCheck(mug), None, config)
+        scene.settle(0.3)
+        episode.perception = Perception(scene, noise, episode.rng)
+        single = [pose_error(episode.observe()[0], scene.X_WS())[0] for _ in range(12)]
+        watched = [pose_error(episode._watch()[0], scene.X_WS())[0] for _ in range(3)]
+        assert max(watched) < 0.6 * np.median(single)  # σ/√12 against σ√3 for one draw
+    finally:
+        scene.close()
+
+
+def test_a_slip_turns_the_held_mug_in_the_fingers_and_the_grip_holds_it_after(mug, mug_grasps):
+    scene = Scene(mug, np.random.default_rng(0), grasps=mug_grasps)
+    try:
+        episode = Episode(scene, TaskCheck(mug), None, EpisodeConfig())
+        scene.settle(0.3)
+        episode.perception = Perception(scene, episode.config.perception, episode.rng)
+        assert episode._grasp(scene.X_WS(), scene.X_WT(), mug_grasps) is not None
+        scene.robot.move_to(make_pose(t=[0, 0, 0.05]) @ scene.robot.X_WE(), episode.step, scene.dt)
+        X_ES0 = invert(scene.robot.X_WE()) @ scene.X_WS()
+        turned, sagged = perturb.slip(scene, episode.step, 15.0, 0.01)
+        X_ES1 = invert(scene.robot.X_WE()) @ scene.X_WS()
+        assert turned > 3.0 and -0.005 < sagged < 0.02, (turned, sagged)
+        assert np.degrees(rotation_distance(X_ES1[:3, :3], X_ES0[:3, :3])) == pytest.approx(
+            abs(turned), abs=3
+        )
+        scene.robot.move_to(make_pose(t=[0, 0, 0.05]) @ scene.robot.X_WE(), episode.step, scene.dt)
+        X_ES2 = invert(scene.robot.X_WE()) @ scene.X_WS()
+        assert np.linalg.norm(X_ES2[:3, 3] - X_ES1[:3, 3]) < 0.01  # held about where it slipped to
+    finally:
+        scene.close()
 
 
 def test_the_camera_sees_the_meshes_colours(tmp_path):

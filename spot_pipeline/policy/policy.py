@@ -49,6 +49,7 @@ class PolicyConfig:
     prediction: str = "epsilon"  # epsilon | sample
     execute: int = 1  # K: predicted keyframes executed before observing again
     end_threshold: float = 0.95  # the task counts as done (the gripper opens) above this
+    int8: bool = True  # inference's matrix products with 8-bit weights (flat.Dense): 2-3× faster at batch 1
 
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
@@ -198,7 +199,7 @@ class Policy:
             self._unet_parameters = list(unet.parameters())
         version = sum(p._version for p in self._unet_parameters)
         if self._flat is None or self._flat[0] != version:
-            flat = FlatUnet(unet, self.config.network.horizon, POSE_DIM)
+            flat = FlatUnet(unet, self.config.network.horizon, POSE_DIM, self.config.int8)
             steps = torch.tensor(self.ddim.timesteps())
             self._flat = (version, flat, flat.step_films(steps))
         return self._flat[1], self._flat[2]

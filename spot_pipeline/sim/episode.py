@@ -3,16 +3,15 @@ the end state fires; release, settle, judge."""
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as pb
-from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import invert, make_pose, pose_to_quat, transform_points
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.sim import grasp as grasping
+from spot_pipeline.sim import perturb
 from spot_pipeline.sim import push as pushing
 from spot_pipeline.sim.bodies import inertial_pose, set_body_pose
 from spot_pipeline.sim.checks import Outcome, TaskCheck
@@ -37,6 +36,9 @@ class EpisodeConfig:
     slip_m: float = 0.01
     target_shift_m: float = 0.03
     max_steps: int = 25
+    # Camera frames watched, the scene still, before the grasp is chosen: the source's observations are
+    # averaged, as the target's always are (one noisy draw tilted a plate's rim into its riser).
+    watch_frames: int = 5
     # X_SE is measured afresh when two observations in a row put the grasp this far from its average
     # (past the tracker's error on a held object: up to 1.5 cm and 9° at times), or one twice as far
     # (a slip: 1 cm and 15°)
@@ -124,11 +126,16 @@ class Episode:
     # --- phases ----------------------------------------------------------------------------------
 
     def _choose(
-        self, X_WS: np.ndarray, X_WT: np.ndarray, grasps: list[grasping.Grasp], carry: bool = True
+        self,
+        X_WS: np.ndarray,
+        X_WT: np.ndarray,
+        grasps: list[grasping.Grasp],
+        carry: tuple[bool, ...] = (True, False),
+        limits: tuple[int, ...] | None = None,
     ) -> grasping.Grasp | None:
         """The grasp for the source at X_WS and the target at X_WT, or None where the arm reaches none.
-        Without `carry`, the first the arm can pick up with, not one it can also carry along the demo:
-        there is one of those exactly where there is any."""
+        `carry` says, in turn, whether the grasp must also let the arm carry the source along the nearest
+        demo (True) or only pick it up (False); `limits`, how many of the best-ranked are searched."""
         scene, robot = self.scene, self.scene.robot
         path_X_TS = scene.assets.nearest_path(invert(X_WT) @ X_WS, scene.riser_m)
 
@@ -145,8 +152,8 @@ class Episode:
         # far), or, where none can, one it can at least pick up with; further down the ranking only where
         # the arm reaches none of the best.
         paths = scene.assets.keyframe_paths(scene.riser_m, invert(X_WT) @ X_WS)
-        for limit in self.config.grasp_limits:
-            for along_path in (True, False) if carry else (False,):
+        for limit in limits or self.config.grasp_limits:
+            for along_path in carry:
                 chosen = grasping.choose(
                     grasps,
                     X_WS,
@@ -161,6 +168,28 @@ class Episode:
                 if chosen is not None:
                     return chosen
         return None
+
+    def _watch(self) -> tuple[np.ndarray, np.ndarray]:
+        """(X_WS, X_WT) believed after watching the still scene for `watch_frames` camera frames."""
+        still = StaticPose(np.inf, np.inf)
+        X_WS, X_WT = self.observe()
+        X_WS = still.update(X_WS)
+        for _ in range(self.config.watch_frames - 1):
+            self.scene.settle(self.perception.every * self.scene.dt, self.step)
+            X_WS_seen, X_WT = self.observe()
+            X_WS = still.update(X_WS_seen)
+        return X_WS, X_WT
+
+    def _place_robot(self, grasps: list[grasping.Grasp]) -> None:
+        """Set the robot up on the side of the table from which it can carry the source along the
+        demonstrated motion, as a person would place it, or else pick it up: the side the scene chose
+        first, then the other. The episode then chooses its grasp from what it observes."""
+        X_WS, X_WT, first = self.scene.X_WS(), self.scene.X_WT(), self.config.grasp_limits[:1]
+        for carry in (True, False):
+            for _ in range(2):
+                if self._choose(X_WS, X_WT, grasps, carry=(carry,), limits=first) is not None:
+                    return
+                self.scene.switch_sides()
 
     def _grasp(
         self, X_WS: np.ndarray, X_WT: np.ndarray, grasps: list[grasping.Grasp]
@@ -201,59 +230,20 @@ class Episode:
     def _perturb(self) -> None:
         scene, c = self.scene, self.config
         if c.perturbation == "slip":
-            self._slip()
+            self.result.slipped = perturb.slip(scene, self.step, c.slip_deg, c.slip_m)
         elif c.perturbation == "move-target":
             angle = self.rng.uniform(0, 2 * np.pi)
             shift = make_pose(t=[c.target_shift_m * np.cos(angle), c.target_shift_m * np.sin(angle), 0])
             set_body_pose(scene.client, scene.target, shift @ scene.X_WT())
 
-    def _slip(self) -> None:
-        """Push the held object until it has turned slip_deg about the fingers' closing axis and sagged
-        slip_m between the pads (along gravity, in their plane): a slip through the friction, not a jump."""
-        scene, c = self.scene, self.config
-        X_WE0, X_WS0 = scene.robot.X_WE(), scene.X_WS()
-        closing = X_WE0[:3, 1]
-        sag = np.array([0.0, 0.0, -1.0]) + closing * closing[2]
-        sag /= max(np.linalg.norm(sag), 1e-9)
-        X_ES0 = invert(X_WE0) @ X_WS0
-        grip, scene.robot.limits.grip_force_n = scene.robot.limits.grip_force_n, 4.0  # a loosened hold
-        joints = scene.robot.joints()
-        for _ in range(int(0.8 / scene.dt)):
-            scene.robot.hold(joints)
-            X_ES = invert(scene.robot.X_WE()) @ scene.X_WS()
-            turned = Rotation.from_matrix(X_ES[:3, :3] @ X_ES0[:3, :3].T).as_rotvec()[1]  # about E's y
-            sagged = float((scene.robot.X_WE()[:3, :3] @ (X_ES[:3, 3] - X_ES0[:3, 3])) @ sag)
-            torque = np.clip(8.0 * (np.radians(c.slip_deg) - turned), -1.5, 1.5)
-            force = np.clip(400.0 * (c.slip_m - sagged), -25.0, 25.0)
-            if abs(np.radians(c.slip_deg) - turned) < np.radians(1) and abs(c.slip_m - sagged) < 0.002:
-                break
-            position = scene.X_WS()[:3, 3]
-            self.result.slipped = (float(np.degrees(turned)), sagged)
-            pb.applyExternalTorque(
-                scene.source, -1, (torque * closing).tolist(), pb.WORLD_FRAME, physicsClientId=scene.client
-            )
-            pb.applyExternalForce(
-                scene.source,
-                -1,
-                (force * sag).tolist(),
-                position.tolist(),
-                pb.WORLD_FRAME,
-                physicsClientId=scene.client,
-            )
-            self.step()
-        scene.robot.limits.grip_force_n = grip
-
     def run(self, grasps: list[grasping.Grasp], replay_X_TS: np.ndarray | None = None) -> EpisodeResult:
         """Grasp, act, release, settle and judge. replay_X_TS (K, 4, 4): the replay baseline's keyframes."""
         scene, c, result = self.scene, self.config, self.result
         scene.settle(0.3)
-        # The robot is set up on the side of the table from which it can reach a grasp, as a person would
-        # place it; the episode then chooses its grasp from what it observes.
-        if self._choose(scene.X_WS(), scene.X_WT(), grasps, carry=False) is None:
-            scene.switch_sides()
+        self._place_robot(grasps)
         self.perception = Perception(scene, c.perception, self.rng)
         start_X_TS = scene.X_TS()
-        X_WS, X_WT = self.observe()
+        X_WS, X_WT = self._watch()
         chosen = self._grasp(X_WS, X_WT, grasps)
         if chosen is None:
             return self._finish(start_X_TS, GRASP, "no reachable grasp clears the table and the target")
@@ -363,7 +353,7 @@ class Episode:
         ):
             return False
         vertices_W = transform_points(X_WS, source.vertices)
-        turn = self._push_turn(vertices_W, shift)
+        turn = pushing.push_turn(robot, scene.target, vertices_W, shift, c)
         if turn is None:
             return False
         if not self.pushing:
@@ -383,18 +373,6 @@ class Episode:
             robot.move_to(X_WE, self.step, scene.dt)
         self.result.pushes += 1
         return True
-
-    def _push_turn(self, vertices_W: np.ndarray, shift: np.ndarray) -> tuple[float, float] | None:
-        """(pitch, roll) radians: the first way of holding the fingers for the push of the source at
-        vertices_W (N, 3) that the arm reaches all along, without touching the target; None where there
-        is none."""
-        scene, c = self.scene, self.config.push
-        for pitch, roll in itertools.product(np.radians(c.pitches_deg), np.radians(c.rolls_deg)):
-            poses = pushing.push_poses(vertices_W, shift, c, pitch, roll)
-            miss_m, miss_rad = scene.robot.path_reach_error(np.stack(poses), avoid=(scene.target,))
-            if miss_m < 0.01 and miss_rad < 0.1:
-                return float(pitch), float(roll)
-        return None
 
     def _finish(self, start_X_TS: np.ndarray, failure: str | None, note: str = "") -> EpisodeResult:
         result = self.result

@@ -5,6 +5,7 @@ slides a plate home with a finger. Only a motion that is left level and without 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import make_pose, rotation_distance
 from spot_pipeline.sim.grasp import FINGER_Z
+from spot_pipeline.sim.robot import Panda
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -93,3 +95,17 @@ def push_poses(
     start = E - along * config.back_off_m
     end = E + along * distance
     return make_pose(R_WE, start + UP * config.clear_m), make_pose(R_WE, start), make_pose(R_WE, end)
+
+
+def push_turn(
+    robot: Panda, target: int, vertices_W: np.ndarray, shift: np.ndarray, config: PushConfig
+) -> tuple[float, float] | None:
+    """(pitch, roll) radians: the first way of holding the fingers for the push of the source at
+    vertices_W (N, 3) that the arm reaches all along, without touching the target body; None where there
+    is none."""
+    for pitch, roll in itertools.product(np.radians(config.pitches_deg), np.radians(config.rolls_deg)):
+        poses = push_poses(vertices_W, shift, config, pitch, roll)
+        miss_m, miss_rad = robot.path_reach_error(np.stack(poses), avoid=(target,))
+        if miss_m < 0.01 and miss_rad < 0.1:
+            return float(pitch), float(roll)
+    return None
