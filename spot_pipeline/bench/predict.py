@@ -4,6 +4,7 @@ needs no training run."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -26,25 +27,42 @@ def predict_times_ms(policy: Policy, history: np.ndarray, task: str, repeats: in
     return times
 
 
+def _summary(times: list[float]) -> dict:
+    p10, median, p90 = np.percentile(times, [10, 50, 90])
+    return {
+        "median_ms": round(float(median), 2),
+        "p10_ms": round(float(p10), 2),
+        "p90_ms": round(float(p90), 2),
+        "min_ms": round(float(np.min(times)), 2),
+    }
+
+
 def bench_predict(repeats: int = 200, config: PolicyConfig | None = None) -> dict:
-    """Median, 10th and 90th percentile and fastest wall time (ms) of one predict."""
+    """Median, 10th and 90th percentile and fastest wall time (ms) of one predict, with the products'
+    weights in 8 bits (the default) and in float32, the two timed in turn so that a machine whose
+    speed drifts slows both alike."""
     config = config or PolicyConfig()
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     normaliser = Normaliser.fit(rng.uniform(-0.3, 0.3, (64, 3)))
     embedding = rng.normal(size=(1, LANGUAGE_DIM)).astype(np.float32)
-    policy = Policy(PolicyNetwork(config.network), config, normaliser, {"task": "do the task"}, embedding)
+    network = PolicyNetwork(config.network)
+    policies = {
+        int8: Policy(network, dataclasses.replace(config, int8=int8), normaliser, {"task": "do"}, embedding)
+        for int8 in (True, False)
+    }
     history = np.repeat(np.eye(4)[None], 2, axis=0)  # (2, 4, 4)
     history[:, :3, 3] = [[0.2, 0.1, 0.05], [0.18, 0.1, 0.08]]
-    times = predict_times_ms(policy, history, "task", repeats)
-    p10, median, p90 = np.percentile(times, [10, 50, 90])
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(max(repeats // 10, 1)):
+        for int8, policy in policies.items():
+            times[int8] += predict_times_ms(policy, history, "task", 10)
     return {
         "benchmark": "predict",
         "repeats": repeats,
         "inference_steps": config.inference_steps,
         "horizon": config.network.horizon,
-        "median_ms": round(float(median), 2),
-        "p10_ms": round(float(p10), 2),
-        "p90_ms": round(float(p90), 2),
-        "min_ms": round(float(np.min(times)), 2),
+        **_summary(times[config.int8]),  # as configured
+        "int8_weights": _summary(times[True]),
+        "float32_weights": _summary(times[False]),
     }

@@ -64,8 +64,8 @@ class Dense:
         """(B, in) → (B, out)."""
         if self.int8:
             x = torch.nn.functional.pad(x, (0, self.pad)) if self.pad else x
-            y = _INT8_PRODUCT(x.bfloat16(), self.weight_int8, self.scale).float()
-            return y.add_(self.bias_t)
+            # bfloat16 + float32 bias: promoted to float32 in the one addition
+            return torch.add(_INT8_PRODUCT(x.bfloat16(), self.weight_int8, self.scale), self.bias_t)
         y = np.matmul(x.numpy(), self.weight_t)
         y += self.bias
         return torch.from_numpy(y)
