@@ -24,9 +24,10 @@ $(STAMP): $(BIN)/python pyproject.toml | sysdeps
 demo: $(STAMP)
 	@bash scripts/demo.sh
 
+# One process per core, each test file in one of them (its module fixtures are built once).
 test: $(STAMP)
 	$(BIN)/ruff check spot_pipeline stages tests
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check spot_pipeline stages tests
