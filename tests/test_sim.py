@@ -87,6 +87,18 @@ def test_grasps_pinch_the_mesh_between_the_fingers(mug, mug_grasps):
         assert not hand.any()  # nothing of the mug inside the hand behind the fingers
 
 
+def test_the_grasps_clear_shares_are_kept_for_the_newest_sets_of_paths_only(mug, mug_grasps):
+    surface = grasping.TargetSurface.of(mug.target)
+    X_WS, paths = mug.starts[0], mug.keyframe_paths()
+    first = grasping.choose(mug_grasps, X_WS, -1.0, mug.source, surface, paths, limit=5)
+    for shift in range(2 * grasping.SHARED_PATHS):  # a symmetric source's paths, turned anew per episode
+        moved = [make_pose(t=[0.001 * (shift + 1), 0.0, 0.0]) @ path for path in paths]
+        grasping.choose(mug_grasps, X_WS, -1.0, mug.source, surface, moved, limit=5)
+    assert len(surface.shares) == grasping.SHARED_PATHS
+    again = grasping.choose(mug_grasps, X_WS, -1.0, mug.source, surface, paths, limit=5)
+    assert (again is None) == (first is None) and (first is None or again.clear == first.clear)
+
+
 def test_checks_accept_the_demos_ends_and_reject_misses(mug):
     check = TaskCheck(mug)
     assert check.kind == PLACE and check.allowed_tilt < 20

@@ -44,6 +44,7 @@ class GraspConfig:
 
 
 OBSTACLE_CHUNK = 512  # grasps whose hand is tested against an obstacle's points at once
+SHARED_PATHS = 8  # sets of demo paths whose grasps' clear shares are kept
 
 
 @dataclass
@@ -142,7 +143,8 @@ class TargetSurface:
     tree: cKDTree
     floor: float  # the target's lowest z (the table, for a target standing upright)
     # (paths, grasp) → clear share, kept for the episodes that ask again (every one, but a symmetric
-    # source's paths are turned to its start: one entry per episode then)
+    # source's paths are turned to its start: one set of paths per episode then, so only the newest
+    # SHARED_PATHS sets are kept)
     shares: dict = field(default_factory=dict)
 
     @classmethod
@@ -218,7 +220,12 @@ def choose(
     kept = np.flatnonzero(keep)
     scored = [(float(score[i]), grasps[i]) for i in kept[np.argsort(-score[kept], kind="stable")]]
     ranked = []
-    known = target.shares.setdefault(hashlib.sha1(np.concatenate(paths_X_TS).tobytes()).hexdigest(), {})
+    paths_key = hashlib.sha1(np.concatenate(paths_X_TS).tobytes()).hexdigest()
+    known = target.shares.get(paths_key)
+    if known is None:
+        if len(target.shares) >= SHARED_PATHS:
+            target.shares.pop(next(iter(target.shares)))  # the oldest
+        known = target.shares[paths_key] = {}
     for score, g in scored[:limit]:
         key = (g.X_SE.tobytes(), g.width)
         if key not in known:
