@@ -145,8 +145,7 @@ class Episode:
             if along_path:  # the hand must also reach the nearest demo's keyframes after its start, in turn
                 X_SE = invert(X_WS) @ X_WE
                 poses += [X_WT @ X_TS @ X_SE for X_TS in path_X_TS[1:]]
-            miss_m, miss_rad = robot.path_reach_error(np.stack(poses), avoid=(scene.target,))
-            return miss_m < 0.01 and miss_rad < 0.1
+            return robot.reaches(np.stack(poses), avoid=(scene.target,))
 
         # A grasp the arm can carry through the demonstrated motion (a kettle's pour asks the wrist to turn
         # far), or, where none can, one it can at least pick up with; further down the ranking only where

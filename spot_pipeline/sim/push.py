@@ -105,7 +105,6 @@ def push_turn(
     is none."""
     for pitch, roll in itertools.product(np.radians(config.pitches_deg), np.radians(config.rolls_deg)):
         poses = push_poses(vertices_W, shift, config, pitch, roll)
-        miss_m, miss_rad = robot.path_reach_error(np.stack(poses), avoid=(target,))
-        if miss_m < 0.01 and miss_rad < 0.1:
+        if robot.reaches(np.stack(poses), avoid=(target,)):
             return float(pitch), float(roll)
     return None

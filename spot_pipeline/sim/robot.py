@@ -15,6 +15,7 @@ from spot_pipeline.geometry import interpolate, pose_from_quat, pose_to_quat, ro
 ARM = tuple(range(7))
 FINGERS = (9, 10)
 GRASP_LINK = 11  # panda_grasptarget: z out of the fingers, the fingers closing along y
+REACH_M, REACH_RAD = 0.01, 0.1  # a planned gripper pose counts as reached this close
 REST = np.array([0.0, -0.5, 0.0, -2.2, 0.0, 1.7, 0.785])
 FINGER_MAX_M = 0.04  # each finger: the gripper opens to 8 cm
 URDF = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
@@ -120,6 +121,12 @@ class Panda:
             worst_rad = max(worst_rad, float(rotation_distance(reached[:3, :3], X_WE[:3, :3])))
         self.set_joints(saved)
         return worst_m, worst_rad
+
+    def reaches(self, X_WEs: np.ndarray, avoid: tuple[int, ...] = ()) -> bool:
+        """Whether the arm follows gripper poses (N, 4, 4) in turn within REACH_M and REACH_RAD, clear of
+        the bodies `avoid` (`path_reach_error`)."""
+        miss_m, miss_rad = self.path_reach_error(X_WEs, avoid)
+        return miss_m < REACH_M and miss_rad < REACH_RAD
 
     def _touches(self, body: int) -> bool:
         """Whether an arm link (the base and the hand aside) touches the body; one query for all links."""
