@@ -282,6 +282,28 @@ def test_a_slip_turns_the_held_mug_in_the_fingers_and_the_grip_holds_it_after(mu
         scene.close()
 
 
+def test_the_arm_gives_way_to_what_presses_on_the_held_object_up_to_its_limit():
+    # Pressed sideways and up (a vase's wall and the floor of its bore on the pot the arm lowers), the
+    # gripper gives way along the force, as far as the limit of one move, and no farther.
+    client = pb.connect(pb.DIRECT)
+    try:
+        robot = Panda(client, np.eye(4))
+        start = robot.X_WE()
+        goal = make_pose(t=[0.0, 0.0, -0.08]) @ start
+        force = np.array([8.0, 0.0, 6.0])
+
+        def pressed() -> np.ndarray:
+            return force
+
+        robot.move_to(goal, lambda: pb.stepSimulation(physicsClientId=client), 1 / 240, pressed=pressed)
+        offset = robot.X_WE()[:3, 3] - goal[:3, 3]
+        np.testing.assert_allclose(offset, robot.limits.yield_m * force / np.linalg.norm(force), atol=0.003)
+        robot.move_to(goal, lambda: pb.stepSimulation(physicsClientId=client), 1 / 240)
+        assert np.linalg.norm(robot.X_WE()[:3, 3] - goal[:3, 3]) < 0.003  # unpressed, on its goal
+    finally:
+        pb.disconnect(client)
+
+
 def test_the_camera_sees_the_meshes_colours(tmp_path):
     red, blue = trimesh.creation.box((0.08, 0.08, 0.08)), trimesh.creation.box((0.08, 0.08, 0.08))
     red.visual.vertex_colors, blue.visual.vertex_colors = [200, 30, 30, 255], [30, 40, 210, 255]

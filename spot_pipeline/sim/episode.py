@@ -296,7 +296,9 @@ class Episode:
                     break
                 goals, X_WT_goal = [plan.pop(0)], X_WT_fixed  # open loop: the world as first seen
             for X_TS_goal in goals:
-                scene.robot.move_to(X_WT_goal @ X_TS_goal @ X_SE, self.step, scene.dt, settle_s=0.1)
+                scene.robot.move_to(
+                    X_WT_goal @ X_TS_goal @ X_SE, self.step, scene.dt, settle_s=0.1, pressed=scene.target_push
+                )
             result.steps += 1
             if step == c.perturb_at_step and c.perturbation != "none":
                 # The perturbation and the move that answers it are not judged against the constraints:

@@ -30,6 +30,13 @@ class MotionLimits:
     joint_speed_rad_s: float = 1.5
     arm_force_n: float = 240.0
     grip_force_n: float = 60.0
+    # Compliance: pressed by what the held object meets, the gripper gives way at this many metres per
+    # second per newton, never faster than yield_speed_m_s nor farther than yield_m in a move. A stiff
+    # arm drove a pot lowered 5 mm off its vase's axis on into the wall and the floor of the bore,
+    # where it turned in the fingers and wedged.
+    yield_m_s_per_n: float = 0.01
+    yield_speed_m_s: float = 0.3
+    yield_m: float = 0.02
 
 
 class Panda:
@@ -163,23 +170,44 @@ class Panda:
                 physicsClientId=self.client,
             )
 
-    def move_to(self, X_WE: np.ndarray, step: Callable[[], None], dt: float, settle_s: float = 0.15) -> float:
+    def move_to(
+        self,
+        X_WE: np.ndarray,
+        step: Callable[[], None],
+        dt: float,
+        settle_s: float = 0.15,
+        pressed: Callable[[], np.ndarray] | None = None,
+    ) -> float:
         """Go to a gripper pose along the straight, slerped path at the speed limits; each control tick
-        solves the IK of the next waypoint. Returns how far (m) the gripper ended from the goal."""
+        solves the IK of the next waypoint. `pressed()` (3,), the contact force (N, world) on what the hand
+        holds, makes the path give way to it (`MotionLimits.yield_*`). Returns how far (m) the gripper
+        ended from the goal."""
         start = self.X_WE()
         distance = float(np.linalg.norm(X_WE[:3, 3] - start[:3, 3]))
         turn = float(rotation_distance(X_WE[:3, :3], start[:3, :3]))
         duration = max(distance / self.limits.speed_m_s, turn / self.limits.turn_rad_s, 2 * dt)
         ticks = int(np.ceil(duration / dt))
-        for i in range(1, ticks + 1):
-            joints = self.ik(interpolate(start, X_WE, i / ticks))
-            self.hold(joints)
+        given = np.zeros(3)  # how far the path has given way
+        settle = int(settle_s / dt)
+        for i in range(1, ticks + settle + 1):
+            waypoint = interpolate(start, X_WE, i / ticks) if i <= ticks else X_WE.copy()
+            if pressed is not None:
+                given = self._give_way(given, pressed(), dt)
+                waypoint[:3, 3] += given
+            self.hold(self.ik(waypoint))
             step()
-        for _ in range(int(settle_s / dt)):
-            joints = self.ik(X_WE)
-            self.hold(joints)
-            step()
-        return float(np.linalg.norm(self.X_WE()[:3, 3] - X_WE[:3, 3]))
+        return float(np.linalg.norm(self.X_WE()[:3, 3] - X_WE[:3, 3] - given))
+
+    def _give_way(self, given: np.ndarray, force: np.ndarray, dt: float) -> np.ndarray:
+        """The path's offset after a tick of yielding to `force`, within the speed and distance limits."""
+        limits = self.limits
+        velocity = limits.yield_m_s_per_n * force
+        speed = float(np.linalg.norm(velocity))
+        if speed > limits.yield_speed_m_s:
+            velocity *= limits.yield_speed_m_s / speed
+        given = given + velocity * dt
+        far = float(np.linalg.norm(given))
+        return given * (limits.yield_m / far) if far > limits.yield_m else given
 
     def grip(self, closed: bool, step: Callable[[], None], dt: float, seconds: float = 0.6) -> None:
         """Close the fingers (they stop where the object stops them) or open them fully."""

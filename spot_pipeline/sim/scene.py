@@ -237,6 +237,12 @@ class Scene:
             self.robot.hold(joints)
             (step or self.step)()
 
+    def target_push(self) -> np.ndarray:
+        """(3,) the contact force (N, world) of the target on the source, as the last tick left it."""
+        contacts = pb.getContactPoints(bodyA=self.source, bodyB=self.target, physicsClientId=self.client)
+        # Each contact's normal points from the target (B) to the source (A).
+        return sum((np.asarray(c[7]) * c[9] for c in contacts), np.zeros(3))
+
     def X_WS(self) -> np.ndarray:
         """True source pose."""
         return body_pose(self.client, self.source)
