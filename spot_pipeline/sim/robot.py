@@ -181,7 +181,7 @@ class Panda:
         """Go to a gripper pose along the straight, slerped path at the speed limits; each control tick
         solves the IK of the next waypoint. `pressed()` (3,), the contact force (N, world) on what the hand
         holds, makes the path give way to it (`MotionLimits.yield_*`). Returns how far (m) the gripper
-        ended from the goal."""
+        ended from the goal, moved by what it gave way."""
         start = self.X_WE()
         distance = float(np.linalg.norm(X_WE[:3, 3] - start[:3, 3]))
         turn = float(rotation_distance(X_WE[:3, :3], start[:3, :3]))
@@ -201,13 +201,8 @@ class Panda:
     def _give_way(self, given: np.ndarray, force: np.ndarray, dt: float) -> np.ndarray:
         """The path's offset after a tick of yielding to `force`, within the speed and distance limits."""
         limits = self.limits
-        velocity = limits.yield_m_s_per_n * force
-        speed = float(np.linalg.norm(velocity))
-        if speed > limits.yield_speed_m_s:
-            velocity *= limits.yield_speed_m_s / speed
-        given = given + velocity * dt
-        far = float(np.linalg.norm(given))
-        return given * (limits.yield_m / far) if far > limits.yield_m else given
+        velocity = _capped(limits.yield_m_s_per_n * force, limits.yield_speed_m_s)
+        return _capped(given + velocity * dt, limits.yield_m)
 
     def grip(self, closed: bool, step: Callable[[], None], dt: float, seconds: float = 0.6) -> None:
         """Close the fingers (they stop where the object stops them) or open them fully."""
@@ -216,3 +211,9 @@ class Panda:
         for _ in range(int(seconds / dt)):
             self.hold(joints)
             step()
+
+
+def _capped(vector: np.ndarray, length: float) -> np.ndarray:
+    """The vector, scaled down to `length` where it is longer."""
+    norm = float(np.linalg.norm(vector))
+    return vector * (length / norm) if norm > length else vector
