@@ -13,6 +13,7 @@ from policy_fixtures import TINY, synthetic_demos
 from spot_pipeline.bench.train import pose_error, tilt_ok
 from spot_pipeline.dataset.native import META_FILE
 from spot_pipeline.errors import InputError
+from spot_pipeline.geometry import rotation_distance
 from spot_pipeline.policy.conv import SameConv1d
 from spot_pipeline.policy.data import (
     Normaliser,
@@ -140,7 +141,9 @@ def test_a_symmetric_targets_samples_face_the_start_or_the_current_pose(face_sta
     samples = make_samples([demo], [demo.task], 4, 2)
     picked = np.linspace(0, len(samples) - 1, 16).astype(int)  # from the start to the set-down
     obs, future, start = (torch.from_numpy(a[picked]) for a in (samples.obs, samples.future, samples.start))
-    config = TrainConfig(noise_deg=0.0, noise_m=0.0, network=NetworkConfig(face_start=face_start))
+    config = TrainConfig(
+        noise_deg=0.0, noise_m=0.0, slip_fraction=0.0, network=NetworkConfig(face_start=face_start)
+    )
     turned_obs, turned_future, facing_now = augment(
         obs,
         future,
@@ -163,6 +166,31 @@ def test_a_symmetric_targets_samples_face_the_start_or_the_current_pose(face_sta
     # The end-state classifier's copy always faces the current pose.
     now = facing_now[:, -1, :3, 3]
     assert (now[:, 0] > 0).all() and now[:, 1].abs().max() < 1e-9
+
+
+def test_a_slip_turns_one_observed_pose_about_a_point_of_the_object_and_never_the_targets():
+    demo = synthetic_demos("pour-water", 1, seed=3)[0]
+    samples = make_samples([demo], [demo.task], 4, 2, observe_start=True)
+    picked = np.arange(2000) % len(samples)
+    obs, future, start = (torch.from_numpy(a[picked]) for a in (samples.obs, samples.future, samples.start))
+    config = TrainConfig(noise_deg=0.0, noise_m=0.0, slip_fraction=0.5, slip_deg=20.0, slip_pivot_m=0.12)
+    no = torch.zeros(len(picked), dtype=torch.bool)
+    slipped_obs, same_future, classified = augment(
+        obs, future, start, no, no, config, torch.Generator().manual_seed(0)
+    )
+    torch.testing.assert_close(same_future, future, rtol=0, atol=0)
+    torch.testing.assert_close(classified, obs, rtol=0, atol=0)  # the end-state classifier sees no slip
+    torch.testing.assert_close(slipped_obs[:, 0], obs[:, 0], rtol=0, atol=0)  # the start: as it was
+    moved = (slipped_obs - obs).abs().amax(dim=(-2, -1)) > 1e-12  # (N, observed)
+    assert moved.sum(dim=1).max() == 1  # one pose a sample at most
+    assert 0.45 < moved.any(dim=1).float().mean() < 0.55
+    assert moved[:, 1].any() and moved[:, 2].any()  # the previous keyframe or the current pose
+    before, after = obs[moved], slipped_obs[moved]  # (M, 4, 4)
+    turned = np.degrees(rotation_distance(before[:, :3, :3].numpy(), after[:, :3, :3].numpy()))
+    assert turned.max() <= 20.0 + 1e-6 and turned.max() > 15.0
+    # about a point at most 12 cm from the origin: the origin moves at most 2 sin(θ / 2) · 12 cm
+    shifted = (after[:, :3, 3] - before[:, :3, 3]).norm(dim=-1).numpy()
+    assert (shifted <= 2 * np.sin(np.radians(turned) / 2) * 0.12 + 1e-9).all() and shifted.max() > 0.01
 
 
 def test_policy_reaches_held_out_final_poses(mug_policy):

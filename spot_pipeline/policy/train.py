@@ -53,6 +53,13 @@ class TrainConfig:
     # pose is off by a few millimetres (tracking, and the object settling in the fingers), and a policy
     # that has never seen that mistakes a kettle being lifted for one being put back.
     noise_m: float = 0.005
+    # This fraction of the samples sees one observed pose (not the start) as an in-hand slip leaves it:
+    # turned by up to slip_deg about a random axis through a point of the object up to slip_pivot_m from
+    # its origin (where the fingers hold it), the targets still the demo's. A policy that had never seen
+    # a tilted kettle near its start took one for a kettle put back after the pour, and put it down.
+    slip_fraction: float = 0.25
+    slip_deg: float = 20.0
+    slip_pivot_m: float = 0.12
     end_pos_weight: float | None = None  # BCE weight of end-state positives; None: balance the classes
     # The end-state classifier learns from a handful of positives a demo (its last few frames), and at
     # the UNet's 1e-4 its held-out end poses stayed at 0.88-0.94, under the 0.95 that fires; its own
@@ -89,6 +96,24 @@ def _small_turns(n: int, max_rad: float, generator: torch.Generator) -> torch.Te
     return torch.from_numpy(Rotation.from_rotvec((axis * angle).numpy()).as_matrix())
 
 
+def _slip(obs: torch.Tensor, config: TrainConfig, generator: torch.Generator, first: int) -> torch.Tensor:
+    """obs (B, n, 4, 4) with one pose from index `first` on, in `slip_fraction` of the samples, turned
+    about a random point of the object as an in-hand slip turns it."""
+    B, n = obs.shape[:2]
+    slipped = torch.rand(B, generator=generator, dtype=torch.float64) < config.slip_fraction
+    which = torch.randint(first, n, (B,), generator=generator)
+    turn = _small_turns(B, math.radians(config.slip_deg), generator)  # (B, 3, 3)
+    pivot = nn.functional.normalize(torch.randn(B, 3, generator=generator, dtype=torch.float64), dim=-1)
+    pivot = pivot * torch.rand(B, 1, generator=generator, dtype=torch.float64) * config.slip_pivot_m
+    X_pivot = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)  # X · T(p) · R · T(−p): turned about p
+    X_pivot[:, :3, :3] = turn
+    X_pivot[:, :3, 3] = pivot - (turn @ pivot[..., None])[..., 0]
+    rows = torch.arange(B)[slipped]
+    out = obs.clone()
+    out[rows, which[slipped]] = obs[rows, which[slipped]] @ X_pivot[slipped]
+    return out
+
+
 def augment(
     obs: torch.Tensor,
     future: torch.Tensor,
@@ -99,9 +124,11 @@ def augment(
     generator: torch.Generator,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """obs (B, n, 4, 4), future (B, H, 4, 4), start (B, 4, 4): a random turn of a symmetric source about
-    its own axis applied to the whole sample, noise on the observed poses only, then a symmetric
-    target's sample turned to face the episode's start (or the noisy current pose), as at inference.
-    Also the noisy obs turned to face the current pose: what the end-state classifier sees."""
+    its own axis applied to the whole sample, noise (and now and then a slip) on the observed poses
+    only, then a symmetric target's sample turned to face the episode's start (or the current pose), as
+    at inference.
+    Also the noisy obs, never slipped, turned to face the current pose: what the end-state classifier
+    sees (slips labelled as the poses they left made it call a pot 2 cm above its end placed)."""
     B = len(obs)
     turn_s = rotation_z(torch.rand(B, generator=generator, dtype=torch.float64) * 2 * math.pi)
     eye = torch.eye(4, dtype=torch.float64).expand(B, 4, 4)
@@ -116,10 +143,13 @@ def augment(
     )
     radius = torch.rand(B, obs.shape[1], 1, generator=generator, dtype=torch.float64) * config.noise_m
     noisy[..., :3, 3] = obs[..., :3, 3] + shift * radius
-    left, left_now = (
-        X[:, None] for X in facing_turns(start, noisy[:, -1], target_faced, config.network.face_start)
-    )  # (B, 1, 4, 4) each
-    return left @ noisy, left @ future, left_now @ noisy
+    slipped = noisy
+    if config.slip_fraction > 0:
+        slipped = _slip(noisy, config, generator, first=int(config.network.observe_start))
+    face_start = config.network.face_start
+    left = facing_turns(start, slipped[:, -1], target_faced, face_start)[0][:, None]  # (B, 1, 4, 4)
+    left_now = facing_turns(start, noisy[:, -1], target_faced, face_start)[1][:, None]
+    return left @ slipped, left @ future, left_now @ noisy
 
 
 def fit_normaliser(samples: Samples, target_faced: torch.Tensor, face_start: bool) -> Normaliser:
