@@ -26,8 +26,8 @@ from spot_pipeline.policy.data import (
 )
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.flat import FlatUnet
-from spot_pipeline.policy.network import NetworkConfig
-from spot_pipeline.policy.policy import Policy
+from spot_pipeline.policy.network import LANGUAGE_DIM, NetworkConfig, PolicyNetwork
+from spot_pipeline.policy.policy import Policy, PolicyConfig
 from spot_pipeline.policy.train import TrainConfig, augment, train
 from spot_pipeline.policy.unet import ConditionalUnet1D
 
@@ -72,6 +72,28 @@ def test_the_flat_unet_with_8_bit_weights_stays_within_2_percent_of_the_layered_
         out = flat(x, flat.films(steps, cond))
     relative = float((out - expected).norm() / expected.norm())
     assert 1e-4 < relative < 0.02  # rounded, so not exact, but close
+
+
+def test_the_traced_sampler_predicts_what_the_eager_one_does():
+    """From the second prediction of a batch size on, the 8-bit chain runs as one TorchScript trace."""
+    torch.manual_seed(0)
+    normaliser = Normaliser.fit(np.random.default_rng(0).uniform(-0.3, 0.3, (64, 3)))
+    embedding = np.random.default_rng(1).normal(size=(1, LANGUAGE_DIM)).astype(np.float32)
+    network = PolicyNetwork(TINY)
+    traced, eager = (
+        Policy(network, PolicyConfig(network=TINY, trace=trace), normaliser, {"t": "do it"}, embedding)
+        for trace in (True, False)
+    )
+    history = np.repeat(np.eye(4)[None], 3, axis=0)  # (3, 4, 4)
+    history[:, :3, 3] = [[0.2, 0.1, 0.0], [0.2, 0.1, 0.03], [0.19, 0.1, 0.06]]
+    for batch in (history, np.stack([history] * 3)):
+        for seed in range(3):  # the first eager, then traced
+            future, end = traced.predict(batch, "t", seed=seed)
+            future_eager, end_eager = eager.predict(batch, "t", seed=seed)
+            np.testing.assert_allclose(future, future_eager, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(end, end_eager, rtol=0, atol=1e-6)
+    assert set(traced._samplers) == {1, 3} and all(traced._samplers.values())
+    assert not any(eager._samplers.values())
 
 
 @pytest.mark.parametrize("prediction", ["epsilon", "sample"])

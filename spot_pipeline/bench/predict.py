@@ -16,8 +16,9 @@ from spot_pipeline.policy.policy import Policy, PolicyConfig
 
 
 def predict_times_ms(policy: Policy, history: np.ndarray, task: str, repeats: int) -> list[float]:
-    """Wall times (ms) of `repeats` predicts from one history (n, 4, 4), after one that builds what is
-    cached (the flat network, the step films)."""
+    """Wall times (ms) of `repeats` predicts from one history (n, 4, 4), after two that build what is
+    cached (the flat network, the step films, the traced sampler)."""
+    policy.predict(history, task)
     policy.predict(history, task)
     times = []
     for i in range(repeats):

@@ -5,7 +5,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-from collections.abc import Iterator
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +51,7 @@ class PolicyConfig:
     execute: int = 1  # K: predicted keyframes executed before observing again
     end_threshold: float = 0.95  # the task counts as done (the gripper opens) above this
     int8: bool = True  # inference's matrix products with 8-bit weights (flat.Dense): 2-3× faster at batch 1
+    trace: bool = True  # the 8-bit sampler traced by TorchScript (Policy._sampler): a third faster
 
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
@@ -94,6 +96,7 @@ class Policy:
         self.ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
         self._flat: tuple[int, FlatUnet, torch.Tensor] | None = None
         self._unet_parameters: list[torch.Tensor] | None = None
+        self._samplers: dict[int, Callable | None] = {}  # batch size → the traced sampler of this _flat
 
     # --- persistence ---------------------------------------------------------------------------
 
@@ -202,7 +205,37 @@ class Policy:
             flat = FlatUnet(unet, self.config.network.horizon, POSE_DIM, self.config.int8)
             steps = torch.tensor(self.ddim.timesteps())
             self._flat = (version, flat, flat.step_films(steps))
+            self._samplers = {}
         return self._flat[1], self._flat[2]
+
+    def _sampler(self, flat: FlatUnet, noise: torch.Tensor, films: torch.Tensor) -> Callable:
+        """sample(noise (B, H, 9), films (S, B, Σ 2·C·T)) → clean (B, H, 9): the DDIM chain over the flat
+        UNet. With 8-bit weights and a small batch, traced (TorchScript) at the second prediction of a
+        batch size, as the first one's runs: a prediction is some 2000 small operations, which the
+        interpreter dispatches in two thirds of Python's time, and the trace (a second or so) pays only
+        where predictions repeat. The float32 products go through NumPy, which a trace cannot follow."""
+
+        def sample(noise: torch.Tensor, films: torch.Tensor) -> torch.Tensor:
+            step = iter(range(len(films)))  # films in the order of ddim.timesteps, as the chain runs
+            return self.ddim.sample(lambda x, _: flat(x, films[next(step)]), noise)
+
+        B = len(noise)
+        if not (self.config.trace and self.config.int8 and flat.out.int8 and B <= SMALL_BATCH):
+            return sample
+        if B not in self._samplers:
+            self._samplers[B] = None
+            return sample
+        if self._samplers[B] is None:
+            # TorchScript is deprecated in favour of torch.compile, which on CPU needs a C++ compiler at
+            # run time; torch is pinned, and where a later one drops the trace the chain runs eagerly.
+            trace = getattr(torch.jit, "trace", None)
+            if trace is None:
+                return sample
+            with warnings.catch_warnings():  # the trace fixes the batch size and the steps: as meant
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self._samplers[B] = trace(sample, (noise, films), check_trace=False)
+        return self._samplers[B]
 
     def predict(
         self,
@@ -230,14 +263,10 @@ class Policy:
         cond = net.condition(obs, lang, stages)  # (B, G)
         flat, step_parts = self._flat_unet()
         films = flat.cond_films(cond)[None] + step_parts[:, None]  # (S, B, Σ 2·C·T): every step's at once
-        order = {t: i for i, t in enumerate(self.ddim.timesteps())}
-
-        def denoise(x: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-            return flat(x, films[order[int(steps[0])]])
-
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         noise = torch.randn((B, self.config.network.horizon, 9), generator=generator)
-        future = torch.linalg.inv(turn)[:, None] @ self.normaliser.decode(self.ddim.sample(denoise, noise))
+        clean = self._sampler(flat, noise, films)(noise, films)  # (B, H, 9)
+        future = torch.linalg.inv(turn)[:, None] @ self.normaliser.decode(clean)
         future = future.numpy()  # (B, H, 4, 4)
         end = torch.sigmoid(net.end_logit(obs_now, lang, stages)).double().numpy()  # (B,)
         return future, end
