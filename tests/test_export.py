@@ -186,6 +186,8 @@ def test_a_train_section_adds_the_train_stage(exported):
         assert results["tasks"]["pour-water"]["check"] == "pour"  # told by the demos' tilt
         for cell in results["cells"]:
             assert cell["episodes"] == 1 and sum(cell["failures"].values()) == 1 - cell["success"]
+            (episode,) = cell["per_episode"]  # each episode's own verdict, to find the failing scene
+            assert episode["episode"] == 0 and episode["success"] == bool(cell["success"])
         assert (folder / "spot-out" / "eval" / "success.png").stat().st_size > 0
         assert len(list((folder / "spot-out" / "eval" / "episodes").rglob("*.rrd"))) == 1
     finally:

@@ -51,7 +51,7 @@ class PolicyConfig:
     execute: int = 1  # K: predicted keyframes executed before observing again
     end_threshold: float = 0.95  # the task counts as done (the gripper opens) above this
     int8: bool = True  # inference's matrix products with 8-bit weights (flat.Dense): 2-3× faster at batch 1
-    trace: bool = True  # the 8-bit sampler traced by TorchScript (Policy._sampler): a third faster
+    trace: bool = True  # the 8-bit sampler traced by TorchScript (Policy._sampler): a quarter faster
 
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
@@ -211,9 +211,10 @@ class Policy:
     def _sampler(self, flat: FlatUnet, noise: torch.Tensor, films: torch.Tensor) -> Callable:
         """sample(noise (B, H, 9), films (S, B, Σ 2·C·T)) → clean (B, H, 9): the DDIM chain over the flat
         UNet. With 8-bit weights and a small batch, traced (TorchScript) at the second prediction of a
-        batch size, as the first one's runs: a prediction is some 2000 small operations, which the
-        interpreter dispatches in two thirds of Python's time, and the trace (a second or so) pays only
-        where predictions repeat. The float32 products go through NumPy, which a trace cannot follow."""
+        batch size (the first runs eagerly): a prediction is some 2000 small operations, which the
+        interpreter dispatches in about three quarters of Python's time, and the trace (a second or so)
+        pays only where predictions repeat. The float32 products go through NumPy, which a trace cannot
+        follow."""
 
         def sample(noise: torch.Tensor, films: torch.Tensor) -> torch.Tensor:
             step = iter(range(len(films)))  # films in the order of ddim.timesteps, as the chain runs

@@ -197,7 +197,8 @@ def run_episodes(world: World, jobs: list, config: EvaluateConfig) -> Iterator[t
 
 
 def summarise(results: list[EpisodeResult]) -> dict:
-    """Success, failure shares and constraint figures of one cell."""
+    """Success, failure counts and constraint figures of one cell (results in episode order), and each
+    episode's own."""
     n = len(results)
     outcomes = [r.outcome for r in results if r.outcome is not None]
     return {
@@ -213,6 +214,28 @@ def summarise(results: list[EpisodeResult]) -> dict:
         ),
         "end_fired": round(sum(r.end_fired for r in results) / max(n, 1), 3),
         "mean_steps": round(float(np.mean([r.steps for r in results])) if results else 0.0, 1),
+        "per_episode": [_episode_row(i, r) for i, r in enumerate(results)],
+    }
+
+
+def _episode_row(index: int, result: EpisodeResult) -> dict:
+    """One episode's verdict and figures, for finding the scene behind a cell's failures."""
+    outcome = result.outcome
+    return {
+        "episode": index,
+        "success": result.success,
+        "failure": result.failure,
+        "steps": result.steps,
+        "end_fired": result.end_fired,
+        "position_error_m": round(outcome.position_error_m, 4) if outcome else None,
+        "violation_deg": round(outcome.violation_deg, 2) if outcome else None,
+        "slipped_deg_m": [round(result.slipped[0], 2), round(result.slipped[1], 4)],
+        "pushes": result.pushes,
+        "max_tracking_error_m_deg": [
+            round(result.max_tracking_error_m, 4),
+            round(result.max_tracking_error_deg, 2),
+        ],
+        "note": result.note,
     }
 
 
