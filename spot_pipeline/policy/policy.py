@@ -221,7 +221,7 @@ class Policy:
             return self.ddim.sample(lambda x, _: flat(x, films[next(step)]), noise)
 
         B = len(noise)
-        if not (self.config.trace and self.config.int8 and flat.out.int8 and B <= SMALL_BATCH):
+        if not (self.config.trace and flat.out.int8 and B <= SMALL_BATCH):
             return sample
         if B not in self._samplers:
             self._samplers[B] = None

@@ -21,6 +21,7 @@ from spot_pipeline.policy.data import (
     Samples,
     Symmetry,
     ends_where_it_began,
+    facing_turn,
     facing_turns,
     make_samples,
     rotation_z,
@@ -146,9 +147,9 @@ def augment(
     slipped = noisy
     if config.slip_fraction > 0:
         slipped = _slip(noisy, config, generator, first=int(config.network.observe_start))
-    face_start = config.network.face_start
-    left = facing_turns(start, slipped[:, -1], target_faced, face_start)[0][:, None]  # (B, 1, 4, 4)
-    left_now = facing_turns(start, noisy[:, -1], target_faced, face_start)[1][:, None]
+    faced = start if config.network.face_start else slipped[:, -1]
+    left = facing_turn(faced, target_faced)[:, None]  # (B, 1, 4, 4)
+    left_now = facing_turn(noisy[:, -1], target_faced)[:, None]
     return left @ slipped, left @ future, left_now @ noisy
 
 
