@@ -60,29 +60,32 @@ def test_the_flat_unet_matches_the_layered_one():
         torch.testing.assert_close(flat.films(steps, cond), torch.cat(expected_films, dim=1))
 
 
-def test_the_flat_unet_with_8_bit_weights_stays_within_2_percent_of_the_layered_one():
-    """Per-row scaled 8-bit weights (and a first layer padded to the kernel's multiple of 32)."""
+@pytest.mark.parametrize("precision, bound", [("int8", 0.03), ("float16", 0.001)])
+def test_the_flat_unet_with_quantised_products_stays_close_to_the_layered_one(precision, bound):
+    """8-bit weights scaled per row on 8-bit inputs (a first layer of 36 inputs), or half-precision
+    weights: within 3% and 0.1% of the float32 output."""
     torch.manual_seed(0)
     unet = ConditionalUnet1D(9, 12, (64, 128, 192), 5, 32).eval()
     x, steps, cond = torch.randn(3, 4, 9), torch.tensor([0, 40, 90]), torch.randn(3, 12)
     with torch.inference_mode():
         expected = unet(x, steps, cond)
-        flat = FlatUnet(unet, 4, 9, int8=True)
-        assert all(block.first.int8 and block.second.int8 for block in flat.blocks())
+        flat = FlatUnet(unet, 4, 9, precision=precision)
+        assert all(block.first.precision == block.second.precision == precision for block in flat.blocks())
         out = flat(x, flat.films(steps, cond))
     relative = float((out - expected).norm() / expected.norm())
-    assert 1e-4 < relative < 0.02  # rounded, so not exact, but close
+    assert bound / 100 < relative < bound  # rounded, so not exact, but close
 
 
 def test_the_traced_sampler_predicts_what_the_eager_one_does():
-    """From the second prediction of a batch size on, the 8-bit chain runs as one TorchScript trace."""
+    """From the second prediction of a batch size on, the quantised chain runs as one TorchScript trace;
+    its end-state classifier in half precision says what the float32 one does."""
     torch.manual_seed(0)
     normaliser = Normaliser.fit(np.random.default_rng(0).uniform(-0.3, 0.3, (64, 3)))
     embedding = np.random.default_rng(1).normal(size=(1, LANGUAGE_DIM)).astype(np.float32)
     network = PolicyNetwork(TINY)
-    traced, eager = (
-        Policy(network, PolicyConfig(network=TINY, trace=trace), normaliser, {"t": "do it"}, embedding)
-        for trace in (True, False)
+    traced, eager, exact = (
+        Policy(network, PolicyConfig(TINY, trace=trace, precision=p), normaliser, {"t": "do it"}, embedding)
+        for trace, p in ((True, "int8"), (False, "int8"), (False, "float32"))
     )
     history = np.repeat(np.eye(4)[None], 3, axis=0)  # (3, 4, 4)
     history[:, :3, 3] = [[0.2, 0.1, 0.0], [0.2, 0.1, 0.03], [0.19, 0.1, 0.06]]
@@ -92,6 +95,7 @@ def test_the_traced_sampler_predicts_what_the_eager_one_does():
             future_eager, end_eager = eager.predict(batch, "t", seed=seed)
             np.testing.assert_allclose(future, future_eager, rtol=0, atol=1e-6)
             np.testing.assert_allclose(end, end_eager, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(end, exact.predict(batch, "t", seed=seed)[1], rtol=0, atol=1e-3)
     assert set(traced._samplers) == {1, 3} and all(traced._samplers.values())
     assert not any(eager._samplers.values())
 

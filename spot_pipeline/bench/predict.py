@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from spot_pipeline.policy.data import Normaliser
+from spot_pipeline.policy.flat import PRECISIONS
 from spot_pipeline.policy.network import LANGUAGE_DIM, PolicyNetwork
 from spot_pipeline.policy.policy import Policy, PolicyConfig
 
@@ -39,9 +40,9 @@ def _summary(times: list[float]) -> dict:
 
 
 def bench_predict(repeats: int = 200, config: PolicyConfig | None = None) -> dict:
-    """Median, 10th and 90th percentile and fastest wall time (ms) of one predict, with the products'
-    weights in 8 bits (the default) and in float32, the two timed in turn so that a machine whose
-    speed drifts slows both alike."""
+    """Median, 10th and 90th percentile and fastest wall time (ms) of one predict in every precision of
+    the products (8-bit, the default, half and single), the three timed in turn so that a machine whose
+    speed drifts slows all alike."""
     config = config or PolicyConfig()
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -49,21 +50,23 @@ def bench_predict(repeats: int = 200, config: PolicyConfig | None = None) -> dic
     embedding = rng.normal(size=(1, LANGUAGE_DIM)).astype(np.float32)
     network = PolicyNetwork(config.network)
     policies = {
-        int8: Policy(network, dataclasses.replace(config, int8=int8), normaliser, {"task": "do"}, embedding)
-        for int8 in (True, False)
+        precision: Policy(
+            network, dataclasses.replace(config, precision=precision), normaliser, {"task": "do"}, embedding
+        )
+        for precision in PRECISIONS
     }
     history = np.repeat(np.eye(4)[None], 2, axis=0)  # (2, 4, 4)
     history[:, :3, 3] = [[0.2, 0.1, 0.05], [0.18, 0.1, 0.08]]
-    times: dict[bool, list[float]] = {True: [], False: []}
+    times: dict[str, list[float]] = {precision: [] for precision in PRECISIONS}
     for _ in range(max(repeats // 10, 1)):
-        for int8, policy in policies.items():
-            times[int8] += predict_times_ms(policy, history, "task", 10)
+        for precision, policy in policies.items():
+            times[precision] += predict_times_ms(policy, history, "task", 10)
     return {
         "benchmark": "predict",
         "repeats": repeats,
         "inference_steps": config.inference_steps,
         "horizon": config.network.horizon,
-        **_summary(times[config.int8]),  # as configured
-        "int8_weights": _summary(times[True]),
-        "float32_weights": _summary(times[False]),
+        "precision": config.precision,
+        **_summary(times[config.precision]),  # as configured
+        **{f"{precision}_products": _summary(times[precision]) for precision in PRECISIONS},
     }

@@ -61,8 +61,13 @@ class DDIM:
         for i, t in enumerate(steps):
             a_t, a_prev = bars[i], bars[i + 1]
             out = denoise(x, torch.full((x.shape[0],), t, dtype=torch.long))
-            x0 = (x - math.sqrt(1 - a_t) * out) / math.sqrt(a_t) if self.prediction == "epsilon" else out
+            if self.prediction == "epsilon":
+                x0 = torch.add(x, out, alpha=-math.sqrt(1 - a_t)).mul_(1 / math.sqrt(a_t))
+            else:
+                x0 = out
             x0 = x0.clamp(-self.clip, self.clip)
-            eps = (x - math.sqrt(a_t) * x0) / math.sqrt(1 - a_t)  # consistent with the clipped x0
-            x = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
+            # x_prev = √ᾱ_prev·x0 + √(1−ᾱ_prev)·ε, with ε = (x − √ᾱ_t·x0)/√(1−ᾱ_t) consistent with the
+            # clipped x0: a sum of x0 and x
+            keep = math.sqrt(1 - a_prev) / math.sqrt(1 - a_t)  # 0 at the last step: x0 itself
+            x = (x0 * (math.sqrt(a_prev) - keep * math.sqrt(a_t))).add_(x, alpha=keep) if keep else x0
         return x

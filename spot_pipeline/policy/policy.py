@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import json
+import operator
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -13,12 +15,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+from torch import nn
 
 from spot_pipeline.errors import InputError
+from spot_pipeline.geometry import invert
 from spot_pipeline.policy import language
 from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turns, seen_start
 from spot_pipeline.policy.diffusion import DDIM
-from spot_pipeline.policy.flat import FlatUnet
+from spot_pipeline.policy.flat import FlatUnet, with_dense_layers
 from spot_pipeline.policy.network import POSE_DIM, NetworkConfig, PolicyNetwork
 
 CHECKPOINT_FORMAT = "spot-policy/1"
@@ -50,14 +54,17 @@ class PolicyConfig:
     prediction: str = "epsilon"  # epsilon | sample
     execute: int = 1  # K: predicted keyframes executed before observing again
     end_threshold: float = 0.95  # the task counts as done (the gripper opens) above this
-    int8: bool = True  # inference's matrix products with 8-bit weights (flat.Dense): 2-3× faster at batch 1
-    trace: bool = True  # the 8-bit sampler traced by TorchScript (Policy._sampler): a quarter faster
+    precision: str = "int8"  # inference's matrix products (flat.PRECISIONS): int8 | float16 | float32
+    trace: bool = True  # the sampler traced by TorchScript (Policy._sampler), but in float32
 
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
         """From `dataclasses.asdict` output."""
         # A checkpoint from before the start pose was observed did without it.
         network = {"observe_start": False, "face_start": False, **d["network"]}
+        d = dict(d)
+        if "int8" in d:  # from before the precision was a choice of three
+            d["precision"] = "int8" if d.pop("int8") else "float32"
         return cls(**{**d, "network": NetworkConfig(**network)})
 
 
@@ -69,6 +76,38 @@ class Rollout:
     end_probability: np.ndarray  # (N,): at each of those poses
     predictions: list[np.ndarray]  # each step's (H, 4, 4) prediction
     done: bool  # the end state fired before the step limit
+
+
+class _Sampler(nn.Module):
+    """The condition, the DDIM chain over the flat UNet and the end-state classifier: one module, so
+    that a trace keeps the network's weights as its own rather than as constants."""
+
+    def __init__(self, network: PolicyNetwork, flat: FlatUnet, step_films: torch.Tensor, ddim: DDIM) -> None:
+        super().__init__()
+        if flat.out.precision != "float32":
+            # A copy whose encoders and classifier run their single-row products through the quantised
+            # kernels too, in half precision (close enough for the 0.95 the end state fires at); MKL's
+            # take some 50 µs each. The UNet is shared, not copied: the flat one runs instead.
+            network = copy.deepcopy(network, {id(network.unet): network.unet})
+            with_dense_layers(network, "float16", keep=(network.unet,))
+        self.network, self.flat, self.step_films, self.ddim = network, flat, step_films, ddim
+
+    def forward(
+        self,
+        obs: torch.Tensor,
+        obs_now: torch.Tensor,
+        language: torch.Tensor,
+        stages: torch.Tensor,
+        noise: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs and obs_now (B, observed, 9), language (B, 384), stages (B,), noise (B, H, 9) → the clean
+        sample (B, H, 9) and the end logit (B,)."""
+        net = self.network
+        cond = net.condition(obs, language, stages)  # (B, G)
+        films = (self.flat.cond_films(cond)[None] + self.step_films[:, None]).unbind(0)  # S × (B, Σ 2·C·T)
+        step = iter(films)  # in the order of ddim.timesteps, as the chain runs
+        clean = self.ddim.sample(lambda x, _: self.flat(x, next(step)), noise)
+        return clean, net.end_logit(obs_now, language, stages)
 
 
 class Policy:
@@ -94,8 +133,8 @@ class Policy:
         self._embeddings = {d: e for d, e in zip(tasks.values(), embeddings, strict=True)}
         self.meta = meta or {}
         self.ddim = DDIM(config.train_steps, config.inference_steps, config.prediction)
-        self._flat: tuple[int, FlatUnet, torch.Tensor] | None = None
-        self._unet_parameters: list[torch.Tensor] | None = None
+        self._flat: tuple[int, _Sampler] | None = None
+        self._parameters: list[torch.Tensor] | None = None
         self._samplers: dict[int, Callable | None] = {}  # batch size → the traced sampler of this _flat
 
     # --- persistence ---------------------------------------------------------------------------
@@ -194,34 +233,29 @@ class Policy:
             encoded = [seen_start(e, returns.expand(len(e))) for e in encoded]
         return encoded[0], encoded[1], turn
 
-    def _flat_unet(self) -> tuple[FlatUnet, torch.Tensor]:
-        """The flattened UNet and the FiLM parts from every inference step (S, Σ 2·C·T), made
+    def _flat_sampler(self) -> _Sampler:
+        """The sampler over the flattened UNet, with the FiLM parts from every inference step, made
         again when the weights have changed (an optimiser step or a load updates them in place)."""
-        unet = self.network.unet
-        if self._unet_parameters is None:  # walking the modules for them costs as much as a UNet pass
-            self._unet_parameters = list(unet.parameters())
-        version = sum(p._version for p in self._unet_parameters)
+        if self._parameters is None:  # walking the modules for them costs as much as a UNet pass
+            self._parameters = list(self.network.parameters())
+        version = sum(map(operator.attrgetter("_version"), self._parameters))
         if self._flat is None or self._flat[0] != version:
-            flat = FlatUnet(unet, self.config.network.horizon, POSE_DIM, self.config.int8)
-            steps = torch.tensor(self.ddim.timesteps())
-            self._flat = (version, flat, flat.step_films(steps))
+            flat = FlatUnet(self.network.unet, self.config.network.horizon, POSE_DIM, self.config.precision)
+            step_films = flat.step_films(torch.tensor(self.ddim.timesteps()))  # (S, Σ 2·C·T)
+            self._flat = (version, _Sampler(self.network, flat, step_films, self.ddim))
             self._samplers = {}
-        return self._flat[1], self._flat[2]
+        return self._flat[1]
 
-    def _sampler(self, flat: FlatUnet, noise: torch.Tensor, films: torch.Tensor) -> Callable:
-        """sample(noise (B, H, 9), films (S, B, Σ 2·C·T)) → clean (B, H, 9): the DDIM chain over the flat
-        UNet. With 8-bit weights and a small batch, traced (TorchScript) at the second prediction of a
-        batch size (the first runs eagerly): a prediction is some 2000 small operations, which the
-        interpreter dispatches in about three quarters of Python's time, and the trace (a second or so)
-        pays only where predictions repeat. The float32 products go through NumPy, which a trace cannot
-        follow."""
-
-        def sample(noise: torch.Tensor, films: torch.Tensor) -> torch.Tensor:
-            step = iter(range(len(films)))  # films in the order of ddim.timesteps, as the chain runs
-            return self.ddim.sample(lambda x, _: flat(x, films[next(step)]), noise)
-
-        B = len(noise)
-        if not (self.config.trace and flat.out.int8 and B <= SMALL_BATCH):
+    def _sampler(self, inputs: tuple[torch.Tensor, ...]) -> Callable:
+        """sample(obs, obs_now, language, stages, noise) → clean (B, H, 9) and the end logit (B,): the
+        condition, the DDIM chain over the flat UNet and the classifier. With quantised products and a
+        small batch, traced (TorchScript) at the second prediction of a batch size (the first runs
+        eagerly): a prediction is some 1500 small operations, which the interpreter dispatches in about
+        three quarters of Python's time, and the trace (a second or so) pays only where predictions
+        repeat. The float32 products go through NumPy, which a trace cannot follow."""
+        sample = self._flat_sampler()
+        B = len(inputs[0])
+        if not (self.config.trace and sample.flat.out.precision != "float32" and B <= SMALL_BATCH):
             return sample
         if B not in self._samplers:
             self._samplers[B] = None
@@ -235,7 +269,7 @@ class Policy:
             with warnings.catch_warnings():  # the trace fixes the batch size and the steps: as meant
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
                 warnings.simplefilter("ignore", DeprecationWarning)
-                self._samplers[B] = trace(sample, (noise, films), check_trace=False)
+                self._samplers[B] = trace(sample, inputs, check_trace=False)
         return self._samplers[B]
 
     def predict(
@@ -260,17 +294,12 @@ class Policy:
         obs, obs_now, turn = self._history(history_X_TS, texts)  # (B, observed, 9) ×2, (B, 4, 4)
         lang = torch.from_numpy(np.stack([self.embedding(t) for t in texts]))  # (B, 384)
         stages = torch.as_tensor(np.broadcast_to(stage, (B,)).astype(np.int64))
-        net = self.network
-        cond = net.condition(obs, lang, stages)  # (B, G)
-        flat, step_parts = self._flat_unet()
-        films = flat.cond_films(cond)[None] + step_parts[:, None]  # (S, B, Σ 2·C·T): every step's at once
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         noise = torch.randn((B, self.config.network.horizon, 9), generator=generator)
-        clean = self._sampler(flat, noise, films)(noise, films)  # (B, H, 9)
-        future = torch.linalg.inv(turn)[:, None] @ self.normaliser.decode(clean)
-        future = future.numpy()  # (B, H, 4, 4)
-        end = torch.sigmoid(net.end_logit(obs_now, lang, stages)).double().numpy()  # (B,)
-        return future, end
+        inputs = (obs, obs_now, lang, stages, noise)
+        clean, end_logit = self._sampler(inputs)(*inputs)  # (B, H, 9), (B,)
+        future = torch.from_numpy(invert(turn.numpy()))[:, None] @ self.normaliser.decode(clean)
+        return future.numpy(), torch.sigmoid(end_logit).double().numpy()  # (B, H, 4, 4), (B,)
 
     def end_probability(self, history_X_TS: np.ndarray, task: str, stage: int = 0) -> float:
         """The end-state probability alone (no sampling)."""
