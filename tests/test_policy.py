@@ -39,10 +39,12 @@ def test_the_trimmed_convolution_matches_pytorchs_at_every_length():
         torch.testing.assert_close(same(x), torch.nn.functional.conv1d(x, same.weight, same.bias, padding=2))
 
 
-def test_the_flat_unet_matches_the_layered_one():
-    """Every convolution as one matrix product of flat vectors: the same output for a batch of steps."""
+@pytest.mark.parametrize("down_dims", [(16, 32, 48), (32, 16)])  # (32, 16): an up block with no skip product
+def test_the_flat_unet_matches_the_layered_one(down_dims):
+    """Every convolution as one matrix product of flat vectors, the upsamplings taken into the next
+    product: the same output for a batch of steps."""
     torch.manual_seed(0)
-    unet = ConditionalUnet1D(9, 12, (16, 32, 48), 5, 16, groups=4).eval()
+    unet = ConditionalUnet1D(9, 12, down_dims, 5, 16, groups=4).eval()
     with torch.no_grad():
         for norm in (m for m in unet.modules() if isinstance(m, torch.nn.GroupNorm)):
             norm.weight.normal_(1.0, 0.3), norm.bias.normal_(0.0, 0.3)  # not the identity they start as

@@ -55,7 +55,7 @@ class PolicyConfig:
     execute: int = 1  # K: predicted keyframes executed before observing again
     end_threshold: float = 0.95  # the task counts as done (the gripper opens) above this
     precision: str = "int8"  # inference's matrix products (flat.PRECISIONS): int8 | float16 | float32
-    trace: bool = True  # the sampler traced by TorchScript (Policy._sampler), but in float32
+    trace: bool = True  # the sampler traced by TorchScript (Policy._sampler); float32 products cannot be
 
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
@@ -306,7 +306,8 @@ class Policy:
         with torch.inference_mode():
             _, obs_now, _ = self._history(history_X_TS, [task])
             lang = torch.from_numpy(self.embedding(task)[None])
-            logit = self.network.end_logit(obs_now, lang, torch.tensor([stage]))
+            # the classifier that `predict` runs, so that both say the same
+            logit = self._flat_sampler().network.end_logit(obs_now, lang, torch.tensor([stage]))
         return float(torch.sigmoid(logit)[0])
 
     def rollout(
