@@ -250,7 +250,7 @@ class Policy:
         """sample(obs, obs_now, language, stages, noise) → clean (B, H, 9) and the end logit (B,): the
         condition, the DDIM chain over the flat UNet and the classifier. With quantised products and a
         small batch, traced (TorchScript) at the second prediction of a batch size (the first runs
-        eagerly): a prediction is some 1500 small operations, which the interpreter dispatches in about
+        eagerly): a prediction is some 1200 small operations, which the interpreter dispatches in about
         three quarters of Python's time, and the trace (a second or so) pays only where predictions
         repeat. The float32 products go through NumPy, which a trace cannot follow."""
         sample = self._flat_sampler()
