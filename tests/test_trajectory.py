@@ -81,23 +81,6 @@ def test_a_still_target_whose_estimate_wavers_at_the_end_keeps_its_pose():
     assert not moving.any() and np.linalg.norm(used[:, :3, 3], axis=1).max() < 0.002
 
 
-def test_a_still_target_whose_estimate_is_dragged_off_and_comes_back_at_the_end_keeps_its_pose():
-    """The estimate dragged 2.5 cm for a second (a vase as the plant goes in), held there long enough to
-    look like a stay, and back in place for the video's last 10 frames: the target never moved. Left at
-    the new place for those frames, it did."""
-    rng = np.random.default_rng(5)
-    positions = np.tile([0.1, 0.2, 0.0], (113, 1))
-    positions[80:86, 0] += np.linspace(0.004, 0.025, 6)
-    positions[86:103, 0] += 0.025
-    back = _noisy(_path(positions), rng)
-    used, moving = robust_target(back, np.ones(113, bool), 0.015, np.radians(5), 15)
-    assert not moving.any() and np.linalg.norm(used[:, :3, 3] - [0.1, 0.2, 0.0], axis=1).max() < 0.002
-    positions[103:, 0] += 0.025
-    stayed = _noisy(_path(positions), rng)
-    used, _ = robust_target(stayed, np.ones(113, bool), 0.015, np.radians(5), 15)
-    assert np.linalg.norm(used[100:, :3, 3] - [0.125, 0.2, 0.0], axis=1).max() < 0.003
-
-
 def test_a_carried_run_keeps_the_turn_last_seen():
     """Frames 0–19 seen, 20–24 vanishing (the estimate tilting), 25–59 carried 10 cm in: the run and the
     vanishing frames hold the turn last seen, and keep their positions (where the hand let go is the

@@ -61,7 +61,6 @@ def robust_target(
     out = X_WT.copy()
     moving = np.ones(len(X_WT), bool)
     runs = _join_in_place(X_WT, good, static_runs(X_WT, good, tol_m, np.inf, min_frames), tol_m, min_frames)
-    runs = _back_in_place_at_the_end(X_WT, good, runs, tol_m, min_frames)
     for start, end in runs:
         held = static_runs(X_WT[start:end], good[start:end], tol_m, tol_rad, min(min_frames, end - start))
         a, b = max(held, key=lambda run: run[1] - run[0]) if held else (0, end - start)
@@ -105,34 +104,6 @@ def _join_in_place(
                 continue
         out.append((start, end))
     return out
-
-
-def _back_in_place_at_the_end(
-    X_WT: np.ndarray, good: np.ndarray, runs: list[tuple[int, int]], tol_m: float, min_frames: int
-) -> list[tuple[int, int]]:
-    """Static runs with the video's last stretch taken for a stay where it stands still (half a run at
-    least, too short for one) within tol_m of a run that ended a few runs' length before it: the
-    estimate came back, so that run, what follows it and the tail are one stay (a vase dragged 3 cm by
-    the plant going into it, held there for a second and found again as the plant settled)."""
-    n = len(X_WT)
-    if not runs or runs[-1][1] >= n:
-        return runs
-    start = n  # the tail [start, n) whose good positions stay within tol_m of their average
-    while start > runs[-1][1]:
-        positions = X_WT[start - 1 : n, :3, 3][good[start - 1 : n]]
-        if len(positions) and np.linalg.norm(positions - positions.mean(axis=0), axis=1).max() > tol_m:
-            break
-        start -= 1
-    if good[start:n].sum() < min_frames // 2:
-        return runs
-    tail = X_WT[start:n, :3, 3][good[start:n]].mean(axis=0)
-    for i in range(len(runs) - 1, -1, -1):
-        a, b = runs[i]
-        if start - b >= WAVER_RUNS * min_frames:
-            break
-        if np.linalg.norm(X_WT[a:b, :3, 3][good[a:b]].mean(axis=0) - tail) <= tol_m:
-            return [*runs[:i], (a, n)]
-    return runs
 
 
 def source_in_target(X_WT: np.ndarray, X_WS: np.ndarray) -> np.ndarray:
