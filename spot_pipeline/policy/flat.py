@@ -127,7 +127,9 @@ class FlatGroupNormMish:
         return mish(torch.group_norm(h, self.groups, self.weight, self.bias, self.eps, False))
 
 
-def compose(weight: torch.Tensor, bias: torch.Tensor, inner: tuple[torch.Tensor, torch.Tensor]):
+def compose(
+    weight: torch.Tensor, bias: torch.Tensor, inner: tuple[torch.Tensor, torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A map whose input begins with the output of a linear `inner` (weight, bias) map, applied to that
     map's input instead: (W_a W_i, W_b) and b + W_a b_i, one product where there were two."""
     inner_weight, inner_bias = inner
