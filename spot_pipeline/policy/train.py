@@ -66,6 +66,11 @@ class TrainConfig:
     # the UNet's 1e-4 its held-out end poses stayed at 0.88-0.94, under the 0.95 that fires; its own
     # rate (it shares no weights with the rest) lets it reach that within the same steps.
     end_lr: float = 1e-3
+    # The classifier's observed poses are moved by up to this much more: the demos' end poses spread over
+    # a few millimetres (tracking, and where each was put down), and a classifier that drew its edge
+    # tighter called a held-out mug set on its coaster 0.945 done, under the 0.95 that fires. Drawn from
+    # a generator of its own, so the diffusion's samples are the same with or without it.
+    end_noise_m: float = 0.005
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -135,15 +140,9 @@ def augment(
     eye = torch.eye(4, dtype=torch.float64).expand(B, 4, 4)
     right = torch.where(source_z[:, None, None], turn_s, eye)[:, None]  # (B, 1, 4, 4)
     obs, future = obs @ right, future @ right
-    noisy = obs.clone()
-    n = B * obs.shape[1]
-    turns = _small_turns(n, math.radians(config.noise_deg), generator).view(B, -1, 3, 3)
+    turns = _small_turns(B * obs.shape[1], math.radians(config.noise_deg), generator).view(B, -1, 3, 3)
+    noisy = shifted(obs, config.noise_m, generator)
     noisy[..., :3, :3] = obs[..., :3, :3] @ turns
-    shift = nn.functional.normalize(
-        torch.randn(B, obs.shape[1], 3, generator=generator, dtype=torch.float64), dim=-1
-    )
-    radius = torch.rand(B, obs.shape[1], 1, generator=generator, dtype=torch.float64) * config.noise_m
-    noisy[..., :3, 3] = obs[..., :3, 3] + shift * radius
     slipped = noisy
     if config.slip_fraction > 0:
         slipped = _slip(noisy, config, generator, first=int(config.network.observe_start))
@@ -151,6 +150,15 @@ def augment(
     left = facing_turn(faced, target_faced)[:, None]  # (B, 1, 4, 4)
     left_now = facing_turn(noisy[:, -1], target_faced)[:, None]
     return left @ slipped, left @ future, left_now @ noisy
+
+
+def shifted(X: torch.Tensor, radius_m: float, generator: torch.Generator) -> torch.Tensor:
+    """Poses (B, n, 4, 4) moved each in a random direction by up to radius_m."""
+    B, n = X.shape[:2]
+    direction = nn.functional.normalize(torch.randn(B, n, 3, generator=generator, dtype=X.dtype), dim=-1)
+    out = X.clone()
+    out[..., :3, 3] += direction * torch.rand(B, n, 1, generator=generator, dtype=X.dtype) * radius_m
+    return out
 
 
 def fit_normaliser(samples: Samples, target_faced: torch.Tensor, face_start: bool) -> Normaliser:
@@ -267,6 +275,7 @@ def _optimise(network, samples: Samples, embeddings, normaliser, per_sample, con
     started = time.perf_counter()
     network.train()
     order = torch.randperm(len(samples), generator=generator)
+    end_generator = torch.Generator().manual_seed(config.seed + 1)
     cursor = 0
     for step in progress.track(range(steps), total=steps, unit="steps", description="train"):
         if cursor + config.batch_size > len(order):
@@ -276,6 +285,8 @@ def _optimise(network, samples: Samples, embeddings, normaliser, per_sample, con
         obs, future, obs_now = augment(
             obs_all[idx], future_all[idx], start_all[idx], target_faced[idx], source_z[idx], config, generator
         )
+        if config.end_noise_m > 0:
+            obs_now = shifted(obs_now, config.end_noise_m, end_generator)
         obs_v, future_v, obs_now_v = (normaliser.encode(X).float() for X in (obs, future, obs_now))
         # (B, n, 9), (B, H, 9), (B, n, 9)
         if config.network.observe_start:

@@ -111,6 +111,17 @@ class ObjectTracker:
         judged = enough and visible >= self.config.min_visible
         return fit, judged, rendered
 
+    def _better_of(
+        self, obs: Observation, refined: tuple, X_CO_pred: np.ndarray
+    ) -> tuple[np.ndarray, float, bool, np.ndarray]:
+        """The refined (X_CO, fit, judged, rendered), or the prediction's where it fits the depth better."""
+        visible, hidden = self.visible, self.hidden
+        fit, judged, rendered = self._judge(obs, X_CO_pred)
+        if judged and fit > refined[1]:
+            return X_CO_pred, fit, judged, rendered
+        self.visible, self.hidden = visible, hidden
+        return refined
+
     def _reachable(self, X_CO: np.ndarray, X_CW: np.ndarray) -> bool:
         """Whether the object could have got from where it was last seen to X_CO in the frames since:
         a re-detection elsewhere is a different thing that looks alike."""
@@ -215,6 +226,8 @@ class ObjectTracker:
                 return TrackStep(X_CO_pred, X_WC @ X_CO_pred, 0.0, LOST, rendered, carried, retract)
         X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
         fit, judged, rendered = self._judge(obs, X_CO, strict=self.status == LOST)
+        if config.keep_better_fit and self.status == TRACKED:
+            X_CO, fit, judged, rendered = self._better_of(obs, (X_CO, fit, judged, rendered), X_CO_pred)
         apart = X_CO_hand is not None and np.linalg.norm(X_CO_hand[:3, 3] - X_CO_pred[:3, 3]) > SAME_START_M
         if apart:
             # Sliding into hiding, what is left in view may not say how far the object went (a plate's
