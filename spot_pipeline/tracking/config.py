@@ -29,9 +29,10 @@ class TrackConfig:
     # walks a coaster off along the table, where nothing in its depth holds it back.
     still_m: float = 0.002
     spin_velocity: float = 0.3  # the same for its rotation (kept low: momentum spins a hidden handle)
-    # A refinement whose pose fits the depth worse than the prediction it started from is not taken: the
+    # A refinement whose pose fits the depth worse than the object left where it was is not taken: the
     # silhouette pull it also follows can walk a partly hidden object off (a vase, its rim behind the
-    # hand lowering a plant into it, drawn 3 cm down and away over 20 frames, each fitting worse).
+    # hand lowering a plant into it, drawn 3 cm down and away over 20 frames, each fitting worse), and
+    # the velocity carried forward would keep it going.
     keep_better_fit: bool = True
     search_every: int = 2  # while lost, a wider search after this many frames, the wait growing (to 20)
     search_every_max: int = 20

@@ -112,13 +112,13 @@ class ObjectTracker:
         return fit, judged, rendered
 
     def _better_of(
-        self, obs: Observation, refined: tuple, X_CO_pred: np.ndarray
+        self, obs: Observation, refined: tuple, X_CO: np.ndarray
     ) -> tuple[np.ndarray, float, bool, np.ndarray]:
-        """The refined (X_CO, fit, judged, rendered), or the prediction's where it fits the depth better."""
+        """The refined (X_CO, fit, judged, rendered), or X_CO's where it fits the depth better."""
         visible, hidden = self.visible, self.hidden
-        fit, judged, rendered = self._judge(obs, X_CO_pred)
+        fit, judged, rendered = self._judge(obs, X_CO)
         if judged and fit > refined[1]:
-            return X_CO_pred, fit, judged, rendered
+            return X_CO, fit, judged, rendered
         self.visible, self.hidden = visible, hidden
         return refined
 
@@ -227,7 +227,8 @@ class ObjectTracker:
         X_CO = refine(obs, self.obj, X_CO_pred, config.refine).X_CO
         fit, judged, rendered = self._judge(obs, X_CO, strict=self.status == LOST)
         if config.keep_better_fit and self.status == TRACKED:
-            X_CO, fit, judged, rendered = self._better_of(obs, (X_CO, fit, judged, rendered), X_CO_pred)
+            X_CO_still = X_CW @ self.history[-1]
+            X_CO, fit, judged, rendered = self._better_of(obs, (X_CO, fit, judged, rendered), X_CO_still)
         apart = X_CO_hand is not None and np.linalg.norm(X_CO_hand[:3, 3] - X_CO_pred[:3, 3]) > SAME_START_M
         if apart:
             # Sliding into hiding, what is left in view may not say how far the object went (a plate's
