@@ -3,6 +3,7 @@ demonstrations reaching the held-out demos' final poses."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -289,3 +290,15 @@ def test_training_is_deterministic():
     b, _ = train(demos, config)
     for (name, x), y in zip(a.network.state_dict().items(), b.network.state_dict().values(), strict=True):
         assert torch.equal(x, y), name
+
+
+def test_the_classifiers_extra_noise_leaves_the_diffusion_as_it_was():
+    """The end-state classifier's own position noise comes from a generator of its own: the denoiser's
+    weights are the same to the bit with it or without it, and only the classifier's differ."""
+    demos = synthetic_demos("mug-on-coaster", 2, seed=3)
+    base = TrainConfig(network=TINY, steps=5, batch_size=16)
+    without, _ = train(demos, dataclasses.replace(base, end_noise_m=0.0))
+    with_noise, _ = train(demos, dataclasses.replace(base, end_noise_m=0.01))
+    after = with_noise.network.state_dict()
+    differ = [n for n, x in without.network.state_dict().items() if not torch.equal(x, after[n])]
+    assert differ and all(n.startswith("classifier.") for n in differ), differ

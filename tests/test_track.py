@@ -3,6 +3,7 @@ against the synthetic ground truth."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from spot_pipeline.metrics import add, add_s, auc, mask_iou
 from spot_pipeline.render import MeshRenderer, crop_intrinsics, square_box
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.tracking.carry import let_go_index
-from spot_pipeline.tracking.config import TrackConfig
+from spot_pipeline.tracking.config import TrackConfig, for_role
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register, standing_rotations
@@ -423,6 +424,40 @@ def test_a_flat_object_is_not_kept_where_the_image_has_other_colours():
     step = tracker.step(obs, X_WC)
     if step.status != "lost":  # found again by the search: then where it truly is
         assert np.linalg.norm(step.X_WO[:3, 3]) < 0.005, step.X_WO[:3, 3]
+
+
+def test_a_still_object_half_hidden_by_a_hand_stays_where_it_fits_best():
+    """A vase whose top is behind the hand above it: its outline's pull, unopposed there, walks the
+    refinement down into the table a little each frame, each pose fitting the depth worse. The tracker
+    keeps the object where it was unless a refinement fits better."""
+    cylinder = trimesh.creation.cylinder(radius=0.045, height=0.17, sections=48)
+    cylinder.apply_translation([0.0, 0.0, 0.085])
+    cylinder.visual.vertex_colors = [60, 90, 170, 255]
+    vase = TrackedObject("vase", cylinder)
+    table = trimesh.creation.box((1.0, 1.0, 0.01))
+    table.apply_translation([0.0, 0.0, -0.005])
+    hand = trimesh.creation.box((0.12, 0.08, 0.05))
+    hand.apply_translation([0.0, -0.02, 0.19])
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    size = (160, 120)
+    R_WC = Rotation.from_euler("x", -130, degrees=True).as_matrix()  # 40° down at the vase's middle
+    X_WC = make_pose(R_WC, np.array([0.0, 0.0, 0.085]) - 0.6 * R_WC[:, 2])
+    X_CW = np.linalg.inv(X_WC)
+    layers = np.stack([TrackedObject(n, m).render_in_image(K, X_CW, size) for n, m in
+                       (("vase", cylinder), ("table", table), ("hand", hand))])  # fmt: skip
+    nearest = np.where(layers > 0, layers, np.inf)
+    rgb = np.array([[60, 90, 170], [140, 70, 50], [230, 180, 150]], np.uint8)[nearest.argmin(axis=0)]
+    depth = nearest.min(axis=0)
+    obs = Observation(np.where(np.isfinite(depth), depth, 0.0).astype(np.float32), K, rgb)
+    drift = {}
+    for keep in (True, False):
+        config = dataclasses.replace(for_role(TrackConfig(), vase, "target"), keep_better_fit=keep)
+        tracker = ObjectTracker(vase, np.eye(4), config)
+        for _ in range(12):
+            step = tracker.step(obs, X_WC)
+        assert step.status == "tracked"
+        drift[keep] = float(np.linalg.norm(step.X_WO[:3, 3]))
+    assert drift[True] < 0.008 and drift[False] > 0.02, drift
 
 
 def test_a_flat_object_is_not_taken_back_tilted_out_of_its_plane():
