@@ -292,13 +292,14 @@ def test_training_is_deterministic():
         assert torch.equal(x, y), name
 
 
-def test_the_classifiers_extra_noise_leaves_the_diffusion_as_it_was():
-    """The end-state classifier's own position noise comes from a generator of its own: the denoiser's
-    weights are the same to the bit with it or without it, and only the classifier's differ."""
+def test_the_classifiers_own_augmentation_leaves_the_diffusion_as_it_was():
+    """The end-state classifier's extra position noise and stretched last step come from a generator of
+    their own: the denoiser's weights are the same to the bit with them or without, and only the
+    classifier's differ."""
     demos = synthetic_demos("mug-on-coaster", 2, seed=3)
     base = TrainConfig(network=TINY, steps=5, batch_size=16)
-    without, _ = train(demos, dataclasses.replace(base, end_noise_m=0.0))
-    with_noise, _ = train(demos, dataclasses.replace(base, end_noise_m=0.01))
+    without, _ = train(demos, dataclasses.replace(base, end_noise_m=0.0, end_step_stretch=None))
+    with_noise, _ = train(demos, dataclasses.replace(base, end_noise_m=0.01, end_step_stretch=(0.5, 2.0)))
     after = with_noise.network.state_dict()
     differ = [n for n, x in without.network.state_dict().items() if not torch.equal(x, after[n])]
     assert differ and all(n.startswith("classifier.") for n in differ), differ
