@@ -72,10 +72,13 @@ class TrainConfig:
     # a generator of its own, so the diffusion's samples are the same with or without it.
     end_noise_m: float = 0.005
     # ... and, where a task ends at a place rather than where it began, the step into the current pose
-    # (from the observed pose before it) is stretched by a random factor in this span: that step is
-    # how the keyframer spaced the demo, not whether the task is done, and a classifier that had only
-    # seen 15-25 mm last steps called a held-out mug on its coaster, reached by a 35 mm one, 0.72.
-    end_step_stretch: tuple[float, float] | None = (0.5, 2.0)
+    # (from the observed pose before it) stretched by a random factor in this span (None: not): that
+    # step is how the keyframer spaced the demo, not whether the task is done, and a classifier that
+    # had only seen 15-25 mm last steps called a held-out mug on its coaster, reached by a 35 mm one,
+    # 0.72. Off by default: with (0.5, 2) every held-out end of the benchmark fired, but a small test
+    # policy whose rollout crept up to the coaster in 2 mm steps, shorter than any it was shown, was
+    # never called done (0.92), where without it fired at 0.97.
+    end_step_stretch: tuple[float, float] | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
