@@ -76,6 +76,15 @@ def _objects(folder: Path) -> dict[str, TrackedObject]:
     }
 
 
+def _layered(layers: np.ndarray, colours: list[list[int]], K: np.ndarray) -> Observation:
+    """The observation of rendered depth layers (L, H, W; 0 = nothing) of one colour each: per pixel the
+    nearest layer's depth and colour (no depth where no layer is)."""
+    nearest = np.where(layers > 0, layers, np.inf)
+    rgb = np.array(colours, np.uint8)[nearest.argmin(axis=0)]
+    depth = nearest.min(axis=0)
+    return Observation(np.where(np.isfinite(depth), depth, 0.0).astype(np.float32), K, rgb)
+
+
 def test_tracks_match_ground_truth(mug_demo, tracked):
     table = pq.read_table(tracked / "tracks.parquet")
     expected = ["frame_index", "timestamp", "role", "object", *POSE_COLUMNS, *("w" + c for c in POSE_COLUMNS)]
@@ -389,9 +398,7 @@ def test_a_hand_at_the_objects_depth_does_not_stretch_its_outline():
             np.full(size[::-1], 0.9, np.float32),
         ]
     )
-    nearest = np.where(layers > 0, layers, np.inf)
-    rgb = np.array([[60, 160, 60], [230, 180, 150], [120, 120, 120]], np.uint8)[nearest.argmin(axis=0)]
-    obs = Observation(nearest.min(axis=0).astype(np.float32), K, rgb)
+    obs = _layered(layers, [[60, 160, 60], [230, 180, 150], [120, 120, 120]], K)
     X = X_CO
     for _ in range(5):
         X = refine(obs, obj, X, TrackConfig().refine).X_CO
@@ -445,10 +452,7 @@ def test_a_still_object_half_hidden_by_a_hand_stays_where_it_fits_best():
     X_CW = np.linalg.inv(X_WC)
     layers = np.stack([TrackedObject(n, m).render_in_image(K, X_CW, size) for n, m in
                        (("vase", cylinder), ("table", table), ("hand", hand))])  # fmt: skip
-    nearest = np.where(layers > 0, layers, np.inf)
-    rgb = np.array([[60, 90, 170], [140, 70, 50], [230, 180, 150]], np.uint8)[nearest.argmin(axis=0)]
-    depth = nearest.min(axis=0)
-    obs = Observation(np.where(np.isfinite(depth), depth, 0.0).astype(np.float32), K, rgb)
+    obs = _layered(layers, [[60, 90, 170], [140, 70, 50], [230, 180, 150]], K)
     drift = {}
     for keep in (True, False):
         config = dataclasses.replace(for_role(TrackConfig(), vase, "target"), keep_better_fit=keep)
