@@ -55,7 +55,7 @@ def quantised_kernels() -> bool:
 
 
 @functools.cache
-def _reduce_range() -> bool:
+def seven_bit_inputs() -> bool:
     """Whether 8-bit inputs must keep to 7 bits: FBGEMM's x86 kernels without VNNI sum pairs of
     products in 16 bits, which full-range inputs can overflow."""
     try:
@@ -85,7 +85,7 @@ class Dense(nn.Module):
                     weight, scale, torch.zeros(len(weight), dtype=torch.long), 0, torch.qint8
                 )
             self.packed = torch.ops.quantized.linear_prepack(quantised, bias)
-            self.reduce_range = _reduce_range()
+            self.reduce_range = seven_bit_inputs()
         else:
             self.weight_t = weight.numpy().T.copy()  # (in, out): NumPy's row-major product
             self.bias = bias.numpy().copy()
