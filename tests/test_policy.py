@@ -19,6 +19,7 @@ from spot_pipeline.policy.conv import SameConv1d
 from spot_pipeline.policy.data import (
     Normaliser,
     Symmetry,
+    current_only,
     end_labels,
     ends_where_it_began,
     make_samples,
@@ -129,6 +130,16 @@ def test_the_start_is_seen_by_its_position_and_only_where_the_task_ends_there():
     torch.testing.assert_close(seen[:, 0, 3:], torch.tensor([[1.0, 0, 0, 0, 1, 0]] * 2))
     pour, mug = synthetic_demos("pour-water", 2, seed=1), synthetic_demos("mug-on-coaster", 2, seed=1)
     assert ends_where_it_began(pour) and not ends_where_it_began(mug)
+
+
+def test_the_classifier_sees_the_way_there_only_where_the_task_ends_where_it_began():
+    obs = torch.randn(2, 4, 9)  # the start, two earlier keyframes, the current pose
+    seen = current_only(obs, torch.tensor([True, False]), observe_start=True)
+    torch.testing.assert_close(seen[0], obs[0])  # the kettle: put back, or not yet lifted?
+    torch.testing.assert_close(seen[1, 0], obs[1, 0])
+    torch.testing.assert_close(seen[1, 1:], obs[1, 3:].expand(3, 9))  # the mug: where it is now
+    without_start = current_only(obs[:, 1:], torch.tensor([False, False]), observe_start=False)
+    torch.testing.assert_close(without_start, obs[:, 3:].expand(2, 3, 9))
 
 
 def test_poses_survive_normalisation():
@@ -248,6 +259,22 @@ def test_end_state_fires_at_the_last_keyframe(mug_policy):
         assert fired is not None and fired >= len(keys) - 2, p
 
 
+def test_a_mug_on_its_coaster_is_done_however_long_the_last_step_was(mug_policy):
+    """Whether a mug is on its coaster does not depend on the way it came: the keyframer's spacing
+    (a held-out mug reached by a 35 mm step, where the train demos took 15-25 mm, scored 0.75 with a
+    classifier that saw the step) leaves the end state as it is."""
+    policy, _, held_out = mug_policy
+    assert not policy.config.network.classifier_history
+    demo = held_out[0]
+    X_end = demo.X_TS[-1]
+    p = []
+    for above_m in (0.0, 0.002, 0.02, 0.05):
+        X_before = X_end.copy()
+        X_before[2, 3] += above_m
+        p.append(policy.end_probability(np.stack([demo.X_TS[0], X_before, X_end]), demo.task))
+    assert min(p) > policy.config.end_threshold and max(p) - min(p) < 1e-6, p
+
+
 def test_the_end_state_is_judged_once_the_policy_has_acted(mug_policy):
     policy, _, held_out = mug_policy
     demo = held_out[0]
@@ -296,13 +323,19 @@ def test_training_is_deterministic():
 
 
 def test_the_classifiers_own_augmentation_leaves_the_diffusion_as_it_was():
-    """The end-state classifier's extra position noise and stretched last step come from a generator of
-    their own: the denoiser's weights are the same to the bit with them or without, and only the
-    classifier's differ."""
+    """The end-state classifier's extra position noise comes from a generator of its own: the denoiser's
+    weights are the same to the bit with it or without, and only the classifier's differ."""
     demos = synthetic_demos("mug-on-coaster", 2, seed=3)
     base = TrainConfig(network=TINY, steps=5, batch_size=16)
-    without, _ = train(demos, dataclasses.replace(base, end_noise_m=0.0, end_step_stretch=None))
-    with_noise, _ = train(demos, dataclasses.replace(base, end_noise_m=0.01, end_step_stretch=(0.5, 2.0)))
+    without, _ = train(demos, dataclasses.replace(base, end_noise_m=0.0))
+    with_noise, _ = train(demos, dataclasses.replace(base, end_noise_m=0.01))
     after = with_noise.network.state_dict()
     differ = [n for n, x in without.network.state_dict().items() if not torch.equal(x, after[n])]
     assert differ and all(n.startswith("classifier.") for n in differ), differ
+
+
+def test_a_checkpoint_from_before_the_classifiers_view_keeps_the_history_it_was_trained_on():
+    saved = dataclasses.asdict(PolicyConfig(TINY))
+    assert not PolicyConfig.from_dict(saved).network.classifier_history
+    del saved["network"]["classifier_history"]
+    assert PolicyConfig.from_dict(saved).network.classifier_history

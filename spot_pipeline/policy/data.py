@@ -73,6 +73,18 @@ def seen_start(obs: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.cat([position, identity], dim=-1)[:, None], obs[:, 1:]], dim=1)
 
 
+def current_only(obs: torch.Tensor, returns: torch.Tensor, observe_start: bool) -> torch.Tensor:
+    """Encoded observations (B, observed, 9) as the end-state classifier sees them: the earlier
+    keyframes replaced by the current pose, except in the samples whose task ends where it began
+    (`returns`, (B,)); the start, where observed, as `seen_start` left it."""
+    first = int(observe_start)
+    earlier = obs[:, first:-1]
+    now = obs[:, -1:].expand_as(earlier)
+    out = obs.clone()
+    out[:, first:-1] = torch.where(returns[:, None, None], earlier, now)
+    return out
+
+
 def rotation_z(angle: torch.Tensor) -> torch.Tensor:
     """(B,) angles → (B, 4, 4) turns about z."""
     c, s = angle.cos(), angle.sin()

@@ -30,6 +30,12 @@ class NetworkConfig:
     # where a mug is set down: there the turn swings with the noise and the last approach is learnt
     # from inconsistent examples.
     face_start: bool = True
+    # The end-state classifier sees the earlier keyframes only for a task that ends where it began (it
+    # needs the way there to tell the kettle put back from the kettle not yet lifted); elsewhere the
+    # current pose alone, as whether a mug is on its coaster does not depend on the way it came. Seeing
+    # them, it keyed on the last step's length, which is the keyframer's spacing: a held-out mug on its
+    # coaster, reached by a 35 mm step where the train demos took 15-25 mm, scored 0.75.
+    classifier_history: bool = False
     down_dims: tuple[int, ...] = (128, 256, 384)
     kernel: int = 5
     step_embed_dim: int = 128

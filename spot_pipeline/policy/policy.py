@@ -20,7 +20,7 @@ from torch import nn
 from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import invert
 from spot_pipeline.policy import language
-from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turns, seen_start
+from spot_pipeline.policy.data import Normaliser, Symmetry, current_only, facing_turns, seen_start
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.flat import FlatUnet, with_dense_layers
 from spot_pipeline.policy.network import POSE_DIM, NetworkConfig, PolicyNetwork
@@ -60,8 +60,9 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, d: dict) -> PolicyConfig:
         """From `dataclasses.asdict` output."""
-        # A checkpoint from before the start pose was observed did without it.
-        network = {"observe_start": False, "face_start": False, **d["network"]}
+        # A checkpoint from before the start pose was observed did without it; one from before the
+        # classifier's view was a choice showed it every task's history.
+        network = {"observe_start": False, "face_start": False, "classifier_history": True, **d["network"]}
         d = dict(d)
         if "int8" in d:  # from before the precision was a choice of three
             d["precision"] = "int8" if d.pop("int8") else "float32"
@@ -228,9 +229,11 @@ class Policy:
         start = torch.from_numpy(h[:, 0])
         turn, turn_now = facing_turns(start, poses[:, -1], symmetric, self.config.network.face_start)
         encoded = [self.normaliser.encode(X[:, None] @ poses).float() for X in (turn, turn_now)]
+        returns = torch.tensor([self.returns.get(self._task_name(t), False) for t in tasks]).expand(len(h))
         if self.config.network.observe_start:
-            returns = torch.tensor([self.returns.get(self._task_name(t), False) for t in tasks])
-            encoded = [seen_start(e, returns.expand(len(e))) for e in encoded]
+            encoded = [seen_start(e, returns) for e in encoded]
+        if not self.config.network.classifier_history:
+            encoded[1] = current_only(encoded[1], returns, self.config.network.observe_start)
         return encoded[0], encoded[1], turn
 
     def _flat_sampler(self) -> _Sampler:

@@ -20,6 +20,7 @@ from spot_pipeline.policy.data import (
     Normaliser,
     Samples,
     Symmetry,
+    current_only,
     ends_where_it_began,
     facing_turn,
     facing_turns,
@@ -71,22 +72,12 @@ class TrainConfig:
     # tighter called a held-out mug set on its coaster 0.945 done, under the 0.95 that fires. Drawn from
     # a generator of its own, so the diffusion's samples are the same with or without it.
     end_noise_m: float = 0.005
-    # ... and, where a task ends at a place rather than where it began, the step into the current pose
-    # (from the observed pose before it) stretched by a random factor in this span (None: not): that
-    # step is how the keyframer spaced the demo, not whether the task is done, and a classifier that
-    # had only seen 15-25 mm last steps called a held-out mug on its coaster, reached by a 35 mm one,
-    # 0.72. Off by default: with (0.5, 2) every held-out end of the benchmark fired, but a small test
-    # policy whose rollout crept up to the coaster in 2 mm steps, shorter than any it was shown, was
-    # never called done (0.92), where without it fired at 0.97.
-    end_step_stretch: tuple[float, float] | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.network, dict):
             self.network = NetworkConfig(**self.network)
         self.betas = tuple(self.betas)
-        if self.end_step_stretch is not None:
-            self.end_step_stretch = tuple(self.end_step_stretch)
 
 
 class EMA:
@@ -168,20 +159,6 @@ def shifted(X: torch.Tensor, radius_m: float, generator: torch.Generator) -> tor
     direction = nn.functional.normalize(torch.randn(B, n, 3, generator=generator, dtype=X.dtype), dim=-1)
     out = X.clone()
     out[..., :3, 3] += direction * torch.rand(B, n, 1, generator=generator, dtype=X.dtype) * radius_m
-    return out
-
-
-def stretched_step(
-    obs: torch.Tensor, span: tuple[float, float], keep: torch.Tensor, generator: torch.Generator
-) -> torch.Tensor:
-    """Observed poses (B, n, 4, 4) with the pose before the current one moved along the step between them
-    to a random multiple of its length in span, except where keep (B,) says."""
-    low, high = span
-    scale = low + (high - low) * torch.rand(len(obs), 1, generator=generator, dtype=obs.dtype)
-    scale = torch.where(keep[:, None], torch.ones_like(scale), scale)
-    out = obs.clone()
-    current = obs[:, -1, :3, 3]
-    out[:, -2, :3, 3] = current + (obs[:, -2, :3, 3] - current) * scale
     return out
 
 
@@ -311,12 +288,12 @@ def _optimise(network, samples: Samples, embeddings, normaliser, per_sample, con
         )
         if config.end_noise_m > 0:
             obs_now = shifted(obs_now, config.end_noise_m, end_generator)
-        if config.end_step_stretch is not None:
-            obs_now = stretched_step(obs_now, config.end_step_stretch, returns[idx], end_generator)
         obs_v, future_v, obs_now_v = (normaliser.encode(X).float() for X in (obs, future, obs_now))
         # (B, n, 9), (B, H, 9), (B, n, 9)
         if config.network.observe_start:
             obs_v, obs_now_v = seen_start(obs_v, returns[idx]), seen_start(obs_now_v, returns[idx])
+        if not config.network.classifier_history:
+            obs_now_v = current_only(obs_now_v, returns[idx], config.network.observe_start)
         lang, stage = lang_all[idx], stage_all[idx]
         noise = torch.randn(future_v.shape, generator=generator)
         t = torch.randint(0, config.train_steps, (len(idx),), generator=generator)
