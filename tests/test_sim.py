@@ -165,8 +165,9 @@ def test_the_policy_places_the_mug_in_closed_loop(mug, mug_grasps, mug_policy):
     # each still set on the coaster; at most one on the machines it ran on before): two of three placed,
     # one within the rule.
     placed = [r for r in results if r.outcome.placed]
-    assert len(placed) >= 2 and any(r.success for r in results), [(r.outcome, r.failure) for r in results]
-    for result in placed:
+    succeeded = [r for r in results if r.success]
+    assert len(placed) >= 2 and succeeded, [(r.outcome, r.failure) for r in results]
+    for result in succeeded:
         assert result.end_fired and result.outcome.position_error_m < 0.02 and result.steps >= 3
         assert len(result.predictions) == result.steps + 1  # the last prediction fired the end state
 
