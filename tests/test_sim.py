@@ -133,8 +133,8 @@ def test_replaying_a_demo_places_the_mug(mug, mug_grasps):
     # oracle's 1° per axis): on the way it may lean a little past the demos' tilt allowance (1.7°), and
     # the arm, giving way as the leaning mug touches down on the coaster, lets it lean further (3.3°).
     # Held by its handle the mug may also pivot in the fingers, and whether it does in a given scene
-    # turns on the last bits of the physics: on an AMD EPYC scene 0 pivoted and fell, where an Intel
-    # machine had placed it. So two scenes of three.
+    # turns on the last bits of the physics: on an AMD EPYC scene 0 pivoted and fell, where the machines
+    # the test ran on before had placed it. So two scenes of three.
     placed = [
         r
         for r in results
