@@ -170,12 +170,28 @@ def test_samples_at_keyframes_are_what_a_rollout_sees():
     np.testing.assert_allclose(samples.future[a, 0], demo.X_TS[keys[j + 1]])
     np.testing.assert_allclose(samples.obs[b], demo.X_TS[[keys[j], b]])
     np.testing.assert_allclose(samples.future[b, 0], demo.X_TS[keys[j + 2]])
-    labels = end_labels(demo)
-    assert labels[-1] == 1 and labels[: keys[-2]].sum() == 0
+    labels, weights = end_labels(demo)
+    assert labels[-1] == 1 and labels[: keys[-2]].sum() == 0 and weights[: keys[-2] + 1].min() == 1
     # Observing the start too, every sample begins with the episode's first pose.
     with_start = make_samples([demo], [demo.task], horizon=4, n_obs=2, observe_start=True)
     np.testing.assert_allclose(with_start.obs[i], demo.X_TS[[0, keys[1], keys[2]]])
     np.testing.assert_allclose(with_start.future, samples.future)
+
+
+def test_the_last_approach_just_short_of_the_end_is_left_undecided():
+    demo = synthetic_demos("mug-on-coaster", 1, seed=5)[0]
+    labels, weights = end_labels(demo, within_m=0.005, within_deg=5.0, unsure=2.0)
+    first = int(np.argmax(demo.end_state))
+    last_before = int(demo.keyframes[demo.keyframes < first][-1])
+    d_m = np.linalg.norm(demo.X_TS[:, :3, 3] - demo.X_TS[first, :3, 3], axis=1)
+    d_deg = np.degrees(rotation_distance(demo.X_TS[:, :3, :3], demo.X_TS[first][None, :3, :3]))
+    after = np.arange(len(labels)) > last_before
+    band = after & (d_m <= 0.010) & (d_deg <= 10) & ~((d_m <= 0.005) & (d_deg <= 5))
+    assert band.any() and not labels[band].any()
+    np.testing.assert_array_equal(weights == 0, band)
+    assert weights[last_before] == 1 and labels[-1] == 1
+    # unsure=1 is the old labelling: every frame weighs.
+    assert end_labels(demo, unsure=1.0)[1].min() == 1
 
 
 @pytest.mark.parametrize("face_start", [True, False])

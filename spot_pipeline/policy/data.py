@@ -85,6 +85,19 @@ def current_only(obs: torch.Tensor, returns: torch.Tensor, observe_start: bool) 
     return out
 
 
+def network_views(
+    obs: torch.Tensor, obs_now: torch.Tensor, returns: torch.Tensor, observe_start: bool, history: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Encoded observations (B, observed, 9) for the denoiser and (B, observed, 9) for the end-state
+    classifier → as each sees them: the start as `seen_start` leaves it (where observed), and the
+    classifier's earlier keyframes as `current_only` leaves them unless it is shown the history."""
+    if observe_start:
+        obs, obs_now = seen_start(obs, returns), seen_start(obs_now, returns)
+    if not history:
+        obs_now = current_only(obs_now, returns, observe_start)
+    return obs, obs_now
+
+
 def rotation_z(angle: torch.Tensor) -> torch.Tensor:
     """(B,) angles → (B, 4, 4) turns about z."""
     c, s = angle.cos(), angle.sin()
@@ -223,6 +236,7 @@ class Samples:
     start: np.ndarray  # (N, 4, 4): the episode's first pose
     future: np.ndarray  # (N, H, 4, 4): the next H keyframes, the last repeated past the end
     end: np.ndarray  # (N,) float: end-state label of the current pose
+    end_weight: np.ndarray  # (N,) float: 0 where the label is left undecided
     stage: np.ndarray  # (N,) int
     task: np.ndarray  # (N,) int: index into the task list
 
@@ -230,23 +244,34 @@ class Samples:
         return len(self.end)
 
 
-def end_labels(demo: Demo, within_m: float = 0.005, within_deg: float = 5.0) -> np.ndarray:
-    """(T,) float: the dataset's end-state frames, and the frames after the last keyframe before them
-    that are already at the end pose (within the tolerance). Only the release frame is labelled in
-    the data, while the frames before it, at rest in the same place, look the same: left negative,
-    they would teach the classifier that the end pose is a coin toss."""
+def end_labels(
+    demo: Demo, within_m: float = 0.005, within_deg: float = 5.0, unsure: float = 2.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """(T,) float labels and (T,) float weights. Labelled done: the dataset's end-state frames, and the
+    frames after the last keyframe before them that are already at the end pose (within the
+    tolerance). Only the release frame is labelled in the data, while the frames before it, at rest in
+    the same place, look the same: left negative, they would teach the classifier that the end pose is
+    a coin toss. Weighted 0: the frames of that last approach within `unsure` times the tolerance but
+    not within it. One demo's pose there is another's end (the demos end a centimetre apart along the
+    way in), and a rollout is not asked there, standing at a keyframe, not between them (training
+    weighs them all the same in a task that ends where it began, whose start is near its end)."""
     end = demo.end_state.copy()
+    weight = np.ones(len(end), np.float32)
     if not end.any():
-        return end.astype(np.float32)
+        return end.astype(np.float32), weight
     first = int(np.argmax(end))
     earlier = demo.keyframes[demo.keyframes < first]
     start = int(earlier[-1]) if len(earlier) else 0
     X_end = demo.X_TS[first]
-    near = (np.linalg.norm(demo.X_TS[:, :3, 3] - X_end[:3, 3], axis=1) <= within_m) & (
-        np.degrees(rotation_distance(demo.X_TS[:, :3, :3], X_end[None, :3, :3])) <= within_deg
-    )
+    distance_m = np.linalg.norm(demo.X_TS[:, :3, 3] - X_end[:3, 3], axis=1)
+    distance_deg = np.degrees(rotation_distance(demo.X_TS[:, :3, :3], X_end[None, :3, :3]))
+    near = (distance_m <= within_m) & (distance_deg <= within_deg)
+    nearly = (distance_m <= unsure * within_m) & (distance_deg <= unsure * within_deg)
     end[start:] |= near[start:]
-    return end.astype(np.float32)
+    undecided = np.zeros_like(end)
+    undecided[start + 1 :] = (nearly & ~end)[start + 1 :]  # the keyframe itself stays a negative
+    weight[undecided] = 0.0
+    return end.astype(np.float32), weight
 
 
 def make_samples(
@@ -259,7 +284,7 @@ def make_samples(
     A frame just short of a keyframe is taken as at it, not as before it: its pose is all but the
     keyframe's, and were its next target that keyframe, the network would learn, at the keyframes
     where a rollout stands, the average of a step of nothing and a whole step, and creep."""
-    parts: dict[str, list] = {k: [] for k in ("obs", "start", "future", "end", "stage", "task")}
+    parts: dict[str, list] = {k: [] for k in ("obs", "start", "future", "end", "end_weight", "stage", "task")}
     for demo in demos:
         keys = demo.keyframes
         frames = np.arange(len(demo.X_TS))
@@ -277,7 +302,9 @@ def make_samples(
         parts["obs"].append(demo.X_TS[obs_frames])
         parts["start"].append(np.repeat(demo.X_TS[:1], len(frames), axis=0))
         parts["future"].append(demo.X_TS[future_frames])
-        parts["end"].append(end_labels(demo))
+        labels, weights = end_labels(demo)
+        parts["end"].append(labels)
+        parts["end_weight"].append(weights)
         parts["stage"].append(np.clip(demo.stage, 0, None))
         parts["task"].append(np.full(len(frames), tasks.index(demo.task)))
     return Samples(**{k: np.concatenate(v) for k, v in parts.items()})

@@ -20,7 +20,7 @@ from torch import nn
 from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import invert
 from spot_pipeline.policy import language
-from spot_pipeline.policy.data import Normaliser, Symmetry, current_only, facing_turns, seen_start
+from spot_pipeline.policy.data import Normaliser, Symmetry, facing_turns, network_views
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.flat import FlatUnet, with_dense_layers
 from spot_pipeline.policy.network import POSE_DIM, NetworkConfig, PolicyNetwork
@@ -230,11 +230,9 @@ class Policy:
         turn, turn_now = facing_turns(start, poses[:, -1], symmetric, self.config.network.face_start)
         encoded = [self.normaliser.encode(X[:, None] @ poses).float() for X in (turn, turn_now)]
         returns = torch.tensor([self.returns.get(self._task_name(t), False) for t in tasks]).expand(len(h))
-        if self.config.network.observe_start:
-            encoded = [seen_start(e, returns) for e in encoded]
-        if not self.config.network.classifier_history:
-            encoded[1] = current_only(encoded[1], returns, self.config.network.observe_start)
-        return encoded[0], encoded[1], turn
+        network = self.config.network
+        obs, obs_now = network_views(*encoded, returns, network.observe_start, network.classifier_history)
+        return obs, obs_now, turn
 
     def _flat_sampler(self) -> _Sampler:
         """The sampler over the flattened UNet, with the FiLM parts from every inference step, made

@@ -20,13 +20,12 @@ from spot_pipeline.policy.data import (
     Normaliser,
     Samples,
     Symmetry,
-    current_only,
     ends_where_it_began,
     facing_turn,
     facing_turns,
     make_samples,
+    network_views,
     rotation_z,
-    seen_start,
 )
 from spot_pipeline.policy.diffusion import DDIM
 from spot_pipeline.policy.network import NetworkConfig, PolicyNetwork
@@ -245,11 +244,20 @@ def _optimise(network, samples: Samples, embeddings, normaliser, per_sample, con
     lang_all = torch.from_numpy(embeddings)[task_all]  # (N, 384)
     # (N,) bool each: the sample's target is faced, its source symmetric, its task ends where it began
     target_faced, source_z, returns = per_sample
-    positives = float(end_all.sum())
+    # A task that ends where it began is asked near its end pose at its start as well (the first
+    # steps): its last approach is not left undecided, or the first step away would be called done.
+    end_weight_all = torch.where(returns, 1.0, torch.from_numpy(samples.end_weight))
+    positives = float((end_all * end_weight_all).sum())
     pos_weight = config.end_pos_weight
     if pos_weight is None:
-        pos_weight = (len(end_all) - positives) / max(positives, 1.0)
-    bce = nn.BCEWithLogitsLoss(pos_weight=torch.tensor(float(pos_weight)))
+        pos_weight = (float(end_weight_all.sum()) - positives) / max(positives, 1.0)
+    pos_weight = torch.tensor(float(pos_weight))
+
+    def bce(logit: torch.Tensor, label: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        loss = nn.functional.binary_cross_entropy_with_logits(
+            logit, label, weight, pos_weight=pos_weight, reduction="sum"
+        )
+        return loss / weight.sum().clamp(min=1.0)
 
     per_epoch = math.ceil(len(samples) / config.batch_size)
     steps = config.epochs * per_epoch if config.epochs else config.steps
@@ -290,17 +298,16 @@ def _optimise(network, samples: Samples, embeddings, normaliser, per_sample, con
             obs_now = shifted(obs_now, config.end_noise_m, end_generator)
         obs_v, future_v, obs_now_v = (normaliser.encode(X).float() for X in (obs, future, obs_now))
         # (B, n, 9), (B, H, 9), (B, n, 9)
-        if config.network.observe_start:
-            obs_v, obs_now_v = seen_start(obs_v, returns[idx]), seen_start(obs_now_v, returns[idx])
-        if not config.network.classifier_history:
-            obs_now_v = current_only(obs_now_v, returns[idx], config.network.observe_start)
+        obs_v, obs_now_v = network_views(
+            obs_v, obs_now_v, returns[idx], config.network.observe_start, config.network.classifier_history
+        )
         lang, stage = lang_all[idx], stage_all[idx]
         noise = torch.randn(future_v.shape, generator=generator)
         t = torch.randint(0, config.train_steps, (len(idx),), generator=generator)
         cond = network.condition(obs_v, lang, stage)
         predicted = network.denoise(ddim.add_noise(future_v, noise, t), t, cond)
         diffusion_loss = nn.functional.mse_loss(predicted, ddim.target(future_v, noise))
-        end_loss = bce(network.end_logit(obs_now_v, lang, stage), end_all[idx])
+        end_loss = bce(network.end_logit(obs_now_v, lang, stage), end_all[idx], end_weight_all[idx])
         loss = diffusion_loss + end_loss
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
