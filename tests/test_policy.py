@@ -15,7 +15,7 @@ from spot_pipeline.bench.train import pose_error, tilt_ok
 from spot_pipeline.dataset.native import META_FILE
 from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import rotation_distance
-from spot_pipeline.policy.conv import SameConv1d
+from spot_pipeline.policy.conv import Downsample1d, SameConv1d, Upsample1d
 from spot_pipeline.policy.data import (
     Normaliser,
     Symmetry,
@@ -34,11 +34,15 @@ from spot_pipeline.policy.train import TrainConfig, augment, train
 from spot_pipeline.policy.unet import ConditionalUnet1D
 
 
-def test_the_trimmed_convolution_matches_pytorchs_at_every_length():
-    same = SameConv1d(6, 5, 5)
+def test_the_convolutions_as_products_match_pytorchs_at_every_length():
+    same, down, up = SameConv1d(6, 5, 5), Downsample1d(6), Upsample1d(6)
     for T in (1, 2, 3, 4, 7):
         x = torch.randn(3, 6, T)
         torch.testing.assert_close(same(x), torch.nn.functional.conv1d(x, same.weight, same.bias, padding=2))
+        conv = torch.nn.functional.conv1d(x, down.weight, down.bias, stride=2, padding=1)
+        torch.testing.assert_close(down(x), conv)
+        transposed = torch.nn.functional.conv_transpose1d(x, up.weight, up.bias, stride=2, padding=1)
+        torch.testing.assert_close(up(x), transposed)
 
 
 @pytest.mark.parametrize("down_dims", [(16, 32, 48), (32, 16)])  # (32, 16): an up block with no skip product

@@ -1,5 +1,7 @@
-"""A 'same'-padded convolution for short sequences. Inference goes through `flat.FlatUnet`, which turns
-every convolution into one matrix product; in training this one skips the taps that only see padding."""
+"""Convolutions over the UNet's short sequences (1 to 4 steps) as matrix products. Inference goes
+through `flat.FlatUnet`, which makes the whole network a few products; in training these do it per
+layer. Over such sequences oneDNN's convolutions took 1.2–3× longer forward and back than the
+products, and the strided and transposed ones 8 ms each back, a sixth of a training step."""
 
 from __future__ import annotations
 
@@ -7,9 +9,23 @@ import torch
 from torch import nn
 
 
+def _product(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, pad: int, stride: int
+) -> torch.Tensor:
+    """x (B, C_in, T) convolved with weight (C_out, C_in, taps), zero-padded by `pad` on both ends, as
+    one product over the windows → (B, C_out, T_out)."""
+    B, c_in, _ = x.shape
+    taps = weight.shape[-1]
+    windows = nn.functional.pad(x, (pad, pad)).unfold(2, taps, stride)  # (B, C_in, T_out, taps)
+    T_out = windows.shape[2]
+    windows = windows.permute(0, 2, 1, 3).reshape(B * T_out, c_in * taps)
+    out = torch.addmm(bias, windows, weight.reshape(len(weight), -1).t())  # (B·T_out, C_out)
+    return out.view(B, T_out, -1).transpose(1, 2)
+
+
 class SameConv1d(nn.Conv1d):
-    """A 'same'-padded odd-kernel convolution that, on a sequence shorter than its reach, uses only the
-    taps that can touch data (the others see zero padding): the same result for less work."""
+    """A 'same'-padded odd-kernel convolution over the taps that can touch data (on a sequence
+    shorter than its reach the others see only zero padding)."""
 
     def __init__(self, c_in: int, c_out: int, kernel: int) -> None:
         super().__init__(c_in, c_out, kernel, padding=kernel // 2)
@@ -17,5 +33,28 @@ class SameConv1d(nn.Conv1d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C_in, T) → (B, C_out, T)
         half = self.kernel_size[0] // 2
         reach = min(half, x.shape[-1] - 1)
-        weight = self.weight[:, :, half - reach : half + reach + 1]
-        return nn.functional.conv1d(x, weight, self.bias, padding=reach)
+        return _product(x, self.weight[:, :, half - reach : half + reach + 1], self.bias, reach, 1)
+
+
+class Downsample1d(nn.Conv1d):
+    """Halves the length: kernel 3, stride 2, padding 1."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__(channels, channels, 3, stride=2, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, T) → (B, C, ⌈T/2⌉)
+        return _product(x, self.weight, self.bias, 1, 2)
+
+
+class Upsample1d(nn.ConvTranspose1d):
+    """Doubles the length: transposed kernel 4, stride 2, padding 1."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__(channels, channels, 4, stride=2, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, T) → (B, C, 2T)
+        # The transposed convolution is the plain one, its kernel flipped and its channels swapped,
+        # over the input with a zero between samples, padded by kernel − 1 − padding = 2.
+        B, C, T = x.shape
+        spread = torch.stack([x, torch.zeros_like(x)], dim=-1).reshape(B, C, 2 * T)[..., :-1]
+        return _product(spread, self.weight.transpose(0, 1).flip(-1), self.bias, 2, 1)

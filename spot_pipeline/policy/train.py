@@ -199,7 +199,11 @@ def train(
     normaliser = fit_normaliser(samples, target_faced, net.face_start)
 
     deterministic = torch.are_deterministic_algorithms_enabled()
+    fill = torch.utils.deterministic.fill_uninitialized_memory
     torch.use_deterministic_algorithms(True)
+    # Deterministic mode also fills every new tensor with NaN, to catch reads of unset memory: a tenth
+    # of a training step, and nothing here reads memory it has not written.
+    torch.utils.deterministic.fill_uninitialized_memory = False
     try:
         torch.manual_seed(config.seed)
         generator = torch.Generator().manual_seed(config.seed)
@@ -217,6 +221,7 @@ def train(
         )
     finally:
         torch.use_deterministic_algorithms(deterministic)
+        torch.utils.deterministic.fill_uninitialized_memory = fill
     policy_config = PolicyConfig(
         config.network, config.train_steps, config.inference_steps, config.prediction, config.execute
     )

@@ -9,7 +9,7 @@ import math
 import torch
 from torch import nn
 
-from spot_pipeline.policy.conv import SameConv1d
+from spot_pipeline.policy.conv import Downsample1d, SameConv1d, Upsample1d
 
 
 class StepEmbedding(nn.Module):
@@ -42,7 +42,7 @@ class FiLMResBlock(nn.Module):
         self.first = ConvBlock(c_in, c_out, kernel, groups)
         self.second = ConvBlock(c_out, c_out, kernel, groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
-        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.skip = SameConv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:  # x (B, C, T), film (B, 2·C_out)
         scale, shift = film[:, :, None].chunk(2, dim=1)  # (B, C_out, 1) each
@@ -74,15 +74,15 @@ class ConditionalUnet1D(nn.Module):
         self.down = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(levels):
             last = i == len(levels) - 1
-            resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
+            resample = nn.Identity() if last else Downsample1d(c_out)
             self.down.append(nn.ModuleList([block(c_in, c_out), block(c_out, c_out), resample]))
         self.mid = nn.ModuleList([block(dims[-1], dims[-1]), block(dims[-1], dims[-1])])
         self.up = nn.ModuleList()
         for c_in, c_out in reversed(levels[1:]):
-            resample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
+            resample = Upsample1d(c_in)
             self.up.append(nn.ModuleList([block(2 * c_out, c_in), block(c_in, c_in), resample]))
         self.head = nn.Sequential(
-            ConvBlock(down_dims[0], down_dims[0], kernel, groups), nn.Conv1d(down_dims[0], action_dim, 1)
+            ConvBlock(down_dims[0], down_dims[0], kernel, groups), SameConv1d(down_dims[0], action_dim, 1)
         )
 
     def blocks(self) -> list[FiLMResBlock]:
