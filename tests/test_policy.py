@@ -194,8 +194,10 @@ def test_the_last_approach_just_short_of_the_end_is_left_undecided():
     assert band.any() and not labels[band].any()
     np.testing.assert_array_equal(weights == 0, band)
     assert weights[last_before] == 1 and labels[-1] == 1
-    # unsure=1 is the old labelling: every frame weighs.
+    # unsure=1 is the old labelling, where every frame weighs, as in a task that ends where it began.
     assert end_labels(demo, unsure=1.0)[1].min() == 1
+    assert make_samples([demo], [demo.task], 4, 2).end_weight.min() == 0
+    assert make_samples([demo], [demo.task], 4, 2, returns={demo.task: True}).end_weight.min() == 1
 
 
 @pytest.mark.parametrize("face_start", [True, False])

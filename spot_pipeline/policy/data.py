@@ -275,7 +275,12 @@ def end_labels(
 
 
 def make_samples(
-    demos: list[Demo], tasks: list[str], horizon: int, n_obs: int, observe_start: bool = False
+    demos: list[Demo],
+    tasks: list[str],
+    horizon: int,
+    n_obs: int,
+    observe_start: bool = False,
+    returns: dict[str, bool] | None = None,
 ) -> Samples:
     """One sample per frame, seen as at its nearest keyframe (in time): history = the episode's first
     frame (with observe_start), the n_obs − 1 keyframes before that keyframe and the frame itself; the
@@ -283,7 +288,8 @@ def make_samples(
 
     A frame just short of a keyframe is taken as at it, not as before it: its pose is all but the
     keyframe's, and were its next target that keyframe, the network would learn, at the keyframes
-    where a rollout stands, the average of a step of nothing and a whole step, and creep."""
+    where a rollout stands, the average of a step of nothing and a whole step, and creep. `returns`:
+    whether each task ends where it began (see `end_labels`)."""
     parts: dict[str, list] = {k: [] for k in ("obs", "start", "future", "end", "end_weight", "stage", "task")}
     for demo in demos:
         keys = demo.keyframes
@@ -302,7 +308,9 @@ def make_samples(
         parts["obs"].append(demo.X_TS[obs_frames])
         parts["start"].append(np.repeat(demo.X_TS[:1], len(frames), axis=0))
         parts["future"].append(demo.X_TS[future_frames])
-        labels, weights = end_labels(demo)
+        # A task that ends where it began (`returns`) is asked near its end pose at its start as well
+        # (after the first step): nothing of its last approach is left undecided.
+        labels, weights = end_labels(demo, unsure=1.0 if (returns or {}).get(demo.task) else 2.0)
         parts["end"].append(labels)
         parts["end_weight"].append(weights)
         parts["stage"].append(np.clip(demo.stage, 0, None))

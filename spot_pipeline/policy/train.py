@@ -193,7 +193,7 @@ def train(
         config.network, observe_start=config.network.observe_start and any(returns.values())
     )
     config = dataclasses.replace(config, network=net)
-    samples = make_samples(demos, names, net.horizon, net.n_obs, net.observe_start)
+    samples = make_samples(demos, names, net.horizon, net.n_obs, net.observe_start, returns)
     target_faced = torch.tensor([symmetries.get(n, Symmetry()).faced for n in names])[samples.task]
     source_z = torch.tensor([symmetries.get(n, Symmetry()).source_z for n in names])[samples.task]
     normaliser = fit_normaliser(samples, target_faced, net.face_start)
@@ -249,9 +249,7 @@ def _optimise(network, samples: Samples, embeddings, normaliser, per_sample, con
     lang_all = torch.from_numpy(embeddings)[task_all]  # (N, 384)
     # (N,) bool each: the sample's target is faced, its source symmetric, its task ends where it began
     target_faced, source_z, returns = per_sample
-    # A task that ends where it began is asked near its end pose at its start as well (the first
-    # steps): its last approach is not left undecided, or the first step away would be called done.
-    end_weight_all = torch.where(returns, 1.0, torch.from_numpy(samples.end_weight))
+    end_weight_all = torch.from_numpy(samples.end_weight)
     positives = float((end_all * end_weight_all).sum())
     pos_weight = config.end_pos_weight
     if pos_weight is None:
