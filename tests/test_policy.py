@@ -45,6 +45,25 @@ def test_the_convolutions_as_products_match_pytorchs_at_every_length():
         torch.testing.assert_close(up(x), transposed)
 
 
+def test_a_convolution_built_for_short_sequences_keeps_only_the_taps_that_touch_data():
+    """Built for 2 steps, a kernel of 5 keeps its middle 3 taps, drawn as the full kernel draws them;
+    it convolves as the full kernel does, refuses longer sequences and loads a full kernel's weights."""
+    torch.manual_seed(0)
+    full = SameConv1d(6, 5, 5)
+    torch.manual_seed(0)
+    short = SameConv1d(6, 5, 5, length=2)
+    assert short.weight.shape == (5, 6, 3)
+    torch.testing.assert_close(short.weight, full.weight[:, :, 1:4], rtol=0, atol=0)
+    for T in (1, 2):
+        x = torch.randn(3, 6, T)
+        torch.testing.assert_close(short(x), full(x))
+    with pytest.raises(ValueError, match="longer"):
+        short(torch.randn(3, 6, 3))
+    other = SameConv1d(6, 5, 5)
+    short.load_state_dict(other.state_dict())
+    torch.testing.assert_close(short.weight, other.weight[:, :, 1:4], rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("down_dims", [(16, 32, 48), (32, 16)])  # (32, 16): an up block with no skip product
 def test_the_flat_unet_matches_the_layered_one(down_dims):
     """Every convolution as one matrix product of flat vectors, the upsamplings taken into the next

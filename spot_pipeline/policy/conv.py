@@ -25,15 +25,32 @@ def _product(
 
 class SameConv1d(nn.Conv1d):
     """A 'same'-padded odd-kernel convolution over the taps that can touch data (on a sequence
-    shorter than its reach the others see only zero padding)."""
+    shorter than its reach the others see only zero padding). Built for sequences of at most `length`,
+    it keeps only those taps, drawn as the full kernel's initialisation draws them: the others would
+    never train, and their gradients, optimiser state and average cost a tenth of a training step."""
 
-    def __init__(self, c_in: int, c_out: int, kernel: int) -> None:
+    def __init__(self, c_in: int, c_out: int, kernel: int, length: int | None = None) -> None:
         super().__init__(c_in, c_out, kernel, padding=kernel // 2)
+        half = kernel // 2
+        if length is not None and length - 1 < half:
+            reach = length - 1
+            self.weight = nn.Parameter(self.weight.detach()[:, :, half - reach : half + reach + 1].clone())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C_in, T) → (B, C_out, T)
-        half = self.kernel_size[0] // 2
-        reach = min(half, x.shape[-1] - 1)
-        return _product(x, self.weight[:, :, half - reach : half + reach + 1], self.bias, reach, 1)
+        kept = self.weight.shape[-1] // 2
+        reach = min(self.kernel_size[0] // 2, x.shape[-1] - 1)
+        if reach > kept:
+            raise ValueError(f"a sequence of {x.shape[-1]} is longer than this convolution was built for")
+        weight = self.weight if reach == kept else self.weight[:, :, kept - reach : kept + reach + 1]
+        return _product(x, weight, self.bias, reach, 1)
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args, **kwargs) -> None:
+        # A checkpoint of the full kernel (saved before the trimming) loads its middle taps.
+        weight = state_dict.get(prefix + "weight")
+        if weight is not None and weight.shape[-1] > self.weight.shape[-1]:
+            half, kept = weight.shape[-1] // 2, self.weight.shape[-1] // 2
+            state_dict[prefix + "weight"] = weight[:, :, half - kept : half + kept + 1]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 class Downsample1d(nn.Conv1d):

@@ -77,7 +77,9 @@ class PolicyNetwork(nn.Module):
         )
         self.language_proj = nn.Linear(LANGUAGE_DIM, c.language_proj_dim)
         cond_dim = c.obs_dim + c.language_proj_dim + c.max_stages
-        self.unet = ConditionalUnet1D(POSE_DIM, cond_dim, c.down_dims, c.kernel, c.step_embed_dim)
+        self.unet = ConditionalUnet1D(
+            POSE_DIM, cond_dim, c.down_dims, c.kernel, c.step_embed_dim, horizon=c.horizon
+        )
         self.classifier = nn.Sequential(
             mlp([obs_in + LANGUAGE_DIM + c.max_stages, c.classifier_hidden, c.classifier_hidden]),
             nn.Linear(c.classifier_hidden, 1),

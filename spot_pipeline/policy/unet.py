@@ -28,19 +28,21 @@ class StepEmbedding(nn.Module):
 
 
 class ConvBlock(nn.Sequential):
-    """Conv1d → GroupNorm → Mish, keeping the length."""
+    """Conv1d → GroupNorm → Mish, keeping the length (at most `length`, where given)."""
 
-    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int) -> None:
-        super().__init__(SameConv1d(c_in, c_out, kernel), nn.GroupNorm(groups, c_out), nn.Mish())
+    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int, length: int | None = None) -> None:
+        super().__init__(SameConv1d(c_in, c_out, kernel, length), nn.GroupNorm(groups, c_out), nn.Mish())
 
 
 class FiLMResBlock(nn.Module):
     """Two conv blocks; the conditioning scales and shifts the first one's output per channel."""
 
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int) -> None:
+    def __init__(
+        self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int, length: int | None = None
+    ) -> None:
         super().__init__()
-        self.first = ConvBlock(c_in, c_out, kernel, groups)
-        self.second = ConvBlock(c_out, c_out, kernel, groups)
+        self.first = ConvBlock(c_in, c_out, kernel, groups, length)
+        self.second = ConvBlock(c_out, c_out, kernel, groups, length)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.skip = SameConv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
@@ -61,28 +63,36 @@ class ConditionalUnet1D(nn.Module):
         kernel: int = 5,
         step_embed_dim: int = 128,
         groups: int = 8,
+        horizon: int | None = None,
     ) -> None:
+        """`horizon`: the one length it will see (then each level's convolutions keep only the taps
+        that can touch its data); None: any length."""
         super().__init__()
         self.step_embedding = StepEmbedding(step_embed_dim)
         cond_dim = step_embed_dim + global_cond_dim
         dims = (action_dim, *down_dims)
         levels = list(itertools.pairwise(dims))
 
-        def block(c_in: int, c_out: int) -> FiLMResBlock:
-            return FiLMResBlock(c_in, c_out, cond_dim, kernel, groups)
+        def length(level: int) -> int | None:
+            return None if horizon is None else max(horizon // 2**level, 1)
+
+        def block(c_in: int, c_out: int, level: int) -> FiLMResBlock:
+            return FiLMResBlock(c_in, c_out, cond_dim, kernel, groups, length(level))
 
         self.down = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(levels):
             last = i == len(levels) - 1
             resample = nn.Identity() if last else Downsample1d(c_out)
-            self.down.append(nn.ModuleList([block(c_in, c_out), block(c_out, c_out), resample]))
-        self.mid = nn.ModuleList([block(dims[-1], dims[-1]), block(dims[-1], dims[-1])])
+            self.down.append(nn.ModuleList([block(c_in, c_out, i), block(c_out, c_out, i), resample]))
+        bottom = len(levels) - 1
+        self.mid = nn.ModuleList([block(dims[-1], dims[-1], bottom), block(dims[-1], dims[-1], bottom)])
         self.up = nn.ModuleList()
-        for c_in, c_out in reversed(levels[1:]):
+        for i, (c_in, c_out) in zip(range(bottom, 0, -1), reversed(levels[1:]), strict=True):
             resample = Upsample1d(c_in)
-            self.up.append(nn.ModuleList([block(2 * c_out, c_in), block(c_in, c_in), resample]))
+            self.up.append(nn.ModuleList([block(2 * c_out, c_in, i), block(c_in, c_in, i), resample]))
         self.head = nn.Sequential(
-            ConvBlock(down_dims[0], down_dims[0], kernel, groups), SameConv1d(down_dims[0], action_dim, 1)
+            ConvBlock(down_dims[0], down_dims[0], kernel, groups, length(0)),
+            SameConv1d(down_dims[0], action_dim, 1),
         )
 
     def blocks(self) -> list[FiLMResBlock]:
