@@ -14,13 +14,34 @@ def _product(
 ) -> torch.Tensor:
     """x (B, C_in, T) convolved with weight (C_out, C_in, taps), zero-padded by `pad` on both ends, as
     one product over the windows → (B, C_out, T_out)."""
-    B, c_in, _ = x.shape
+    B, c_in, T = x.shape
     taps = weight.shape[-1]
-    windows = nn.functional.pad(x, (pad, pad)).unfold(2, taps, stride)  # (B, C_in, T_out, taps)
-    T_out = windows.shape[2]
-    windows = windows.permute(0, 2, 1, 3).reshape(B * T_out, c_in * taps)
+    if taps == T == 1 and pad == 0:  # one step, one tap: no windows to cut or fold back
+        T_out, windows = 1, x.view(B, c_in)
+    else:
+        windows = nn.functional.pad(x, (pad, pad)).unfold(2, taps, stride)  # (B, C_in, T_out, taps)
+        T_out = windows.shape[2]
+        windows = windows.permute(0, 2, 1, 3).reshape(B * T_out, c_in * taps)
     out = torch.addmm(bias, windows, weight.reshape(len(weight), -1).t())  # (B·T_out, C_out)
     return out.view(B, T_out, -1).transpose(1, 2)
+
+
+class _ContiguousGrad(torch.autograd.Function):
+    """The identity, handing its gradient back contiguous: Mish's backward ran 10× slower on the
+    strided gradients that a stack or a concatenation hands back."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return grad.contiguous()
+
+
+def contiguous_grad(x: torch.Tensor) -> torch.Tensor:
+    """x, its gradient made contiguous on the way back."""
+    return _ContiguousGrad.apply(x)
 
 
 class SameConv1d(nn.Conv1d):
@@ -73,5 +94,5 @@ class Upsample1d(nn.ConvTranspose1d):
         # The transposed convolution is the plain one, its kernel flipped and its channels swapped,
         # over the input with a zero between samples, padded by kernel − 1 − padding = 2.
         B, C, T = x.shape
-        spread = torch.stack([x, torch.zeros_like(x)], dim=-1).reshape(B, C, 2 * T)[..., :-1]
+        spread = torch.stack([contiguous_grad(x), torch.zeros_like(x)], dim=-1).reshape(B, C, 2 * T)[..., :-1]
         return _product(spread, self.weight.transpose(0, 1).flip(-1), self.bias, 2, 1)

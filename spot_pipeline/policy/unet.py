@@ -9,7 +9,7 @@ import math
 import torch
 from torch import nn
 
-from spot_pipeline.policy.conv import Downsample1d, SameConv1d, Upsample1d
+from spot_pipeline.policy.conv import Downsample1d, SameConv1d, Upsample1d, contiguous_grad
 
 
 class StepEmbedding(nn.Module):
@@ -123,6 +123,6 @@ class ConditionalUnet1D(nn.Module):
         for block in self.mid:
             h = block(h, next(film))
         for first, second, upsample in self.up:
-            h = torch.cat([h, skips.pop()], dim=1)
+            h = torch.cat([contiguous_grad(h), skips.pop()], dim=1)
             h = upsample(second(first(h, next(film)), next(film)))
         return self.head(h).transpose(1, 2)
