@@ -43,6 +43,14 @@ def test_the_convolutions_as_products_match_pytorchs_at_every_length():
         torch.testing.assert_close(down(x), conv)
         transposed = torch.nn.functional.conv_transpose1d(x, up.weight, up.bias, stride=2, padding=1)
         torch.testing.assert_close(up(x), transposed)
+    # and their gradients, which leave the upsampling contiguous
+    x = torch.randn(3, 6, 2, requires_grad=True)
+    grad = torch.randn(3, 6, 4)
+    (ours,) = torch.autograd.grad(up(x), x, grad)
+    transposed = torch.nn.functional.conv_transpose1d(x, up.weight, up.bias, stride=2, padding=1)
+    (theirs,) = torch.autograd.grad(transposed, x, grad)
+    torch.testing.assert_close(ours, theirs)
+    assert ours.is_contiguous()
 
 
 def test_a_convolution_built_for_short_sequences_keeps_only_the_taps_that_touch_data():
