@@ -44,6 +44,12 @@ def contiguous_grad(x: torch.Tensor) -> torch.Tensor:
     return _ContiguousGrad.apply(x)
 
 
+def _middle_taps(weight: torch.Tensor, reach: int) -> torch.Tensor:
+    """A kernel (C_out, C_in, taps)'s taps within `reach` of its middle (itself where that is all)."""
+    half = weight.shape[-1] // 2
+    return weight if reach >= half else weight[:, :, half - reach : half + reach + 1]
+
+
 class SameConv1d(nn.Conv1d):
     """A 'same'-padded odd-kernel convolution over the taps that can touch data (on a sequence
     shorter than its reach the others see only zero padding). Built for sequences of at most `length`,
@@ -52,25 +58,21 @@ class SameConv1d(nn.Conv1d):
 
     def __init__(self, c_in: int, c_out: int, kernel: int, length: int | None = None) -> None:
         super().__init__(c_in, c_out, kernel, padding=kernel // 2)
-        half = kernel // 2
-        if length is not None and length - 1 < half:
-            reach = length - 1
-            self.weight = nn.Parameter(self.weight.detach()[:, :, half - reach : half + reach + 1].clone())
+        if length is not None and length - 1 < kernel // 2:
+            self.weight = nn.Parameter(_middle_taps(self.weight.detach(), length - 1).clone())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C_in, T) → (B, C_out, T)
         kept = self.weight.shape[-1] // 2
         reach = min(self.kernel_size[0] // 2, x.shape[-1] - 1)
         if reach > kept:
             raise ValueError(f"a sequence of {x.shape[-1]} is longer than this convolution was built for")
-        weight = self.weight if reach == kept else self.weight[:, :, kept - reach : kept + reach + 1]
-        return _product(x, weight, self.bias, reach, 1)
+        return _product(x, _middle_taps(self.weight, reach), self.bias, reach, 1)
 
     def _load_from_state_dict(self, state_dict: dict, prefix: str, *args, **kwargs) -> None:
         # A checkpoint of the full kernel (saved before the trimming) loads its middle taps.
         weight = state_dict.get(prefix + "weight")
         if weight is not None and weight.shape[-1] > self.weight.shape[-1]:
-            half, kept = weight.shape[-1] // 2, self.weight.shape[-1] // 2
-            state_dict[prefix + "weight"] = weight[:, :, half - kept : half + kept + 1]
+            state_dict[prefix + "weight"] = _middle_taps(weight, self.weight.shape[-1] // 2)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
