@@ -58,7 +58,9 @@ def engine_env(monkeypatch) -> dict[str, str]:
     return env
 
 
-SMALL_SYNTH = dict(rgb_size=(320, 240), depth_size=(160, 120), fps=10.0, duration=2.0, scan_frames=10)
+SMALL_SYNTH = dict(
+    realism="none", rgb_size=(320, 240), depth_size=(160, 120), fps=10.0, duration=2.0, scan_frames=10
+)
 
 
 @pytest.fixture(scope="session")

@@ -25,7 +25,7 @@ from spot_pipeline.policy.data import dataset_hash
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.synth.generate import SynthConfig, generate
 
-SMALL = dict(objects="mesh", rgb_size=(320, 240), depth_size=(160, 120), fps=15.0)
+SMALL = dict(realism="none", objects="mesh", rgb_size=(320, 240), depth_size=(160, 120), fps=15.0)
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,12 @@ SOURCE, TARGET, HAND = 2, 3, 4
 def demo_folder(tmp_path_factory) -> Path:
     """Two pour-water demos with the meshes given, ingested and segmented by the pipeline."""
     folder = tmp_path_factory.mktemp("segment")
-    generate(SynthConfig("pour-water", demos=2, seed=3, objects="mesh", fps=5.0, rgb_size=(320, 240)), folder)
+    generate(
+        SynthConfig(
+            "pour-water", demos=2, seed=3, objects="mesh", fps=5.0, rgb_size=(320, 240), realism="none"
+        ),
+        folder,
+    )
     outcomes = runner.run_plan(runner.make_plan(folder, until="segment"))
     assert all(o.error is None for o in outcomes), [str(o.error) for o in outcomes]
     return folder

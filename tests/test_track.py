@@ -30,7 +30,7 @@ from spot_pipeline.tracking.tracker import ObjectTracker
 from stages.track import POSE_COLUMNS, load_masks
 
 INSTANCE = {"source": 2, "target": 3}
-SMALL = dict(objects="mesh", rgb_size=(320, 240), depth_size=(160, 120), fps=10.0)
+SMALL = dict(realism="none", objects="mesh", rgb_size=(320, 240), depth_size=(160, 120), fps=10.0)
 
 
 def _track(folder: Path, method: str = "render-compare") -> Path:

@@ -12,12 +12,21 @@ from scipy.spatial.transform import Rotation
 
 from spot_pipeline import progress
 from spot_pipeline.camera import intrinsics, scale_intrinsics
-from spot_pipeline.geometry import invert, make_pose
+from spot_pipeline.geometry import interpolate, invert, make_pose, transform_points
 from spot_pipeline.synth.camera_paths import arkit_error, handheld_path, orbit_path
 from spot_pipeline.synth.meshes import ObjectModel, hand_mesh
+from spot_pipeline.synth.phone import (
+    PhoneCamera,
+    blur_and_skew,
+    camera_image,
+    exposure_windows,
+    plan_exposure,
+)
 from spot_pipeline.synth.render import (
+    DISTRACTOR,
     HAND,
     INSTANCE_NAMES,
+    SKIN,
     SOURCE,
     TARGET,
     Environment,
@@ -25,10 +34,13 @@ from spot_pipeline.synth.render import (
     MeshData,
 )
 from spot_pipeline.synth.sensor import DepthNoise, lidar_depth, rgb_sensor
-from spot_pipeline.synth.tasks import TASKS, plan_demo, task_objects
+from spot_pipeline.synth.tasks import plan_demo, task_objects, task_spec
 from spot_pipeline.synth.writers import make_writer
 
 FORMATS = ("stray", "r3d", "folder")
+REALISM = ("none", "phone")
+METER_SIZE = (48, 36)  # what auto exposure looks at: the mean of a small image
+METER_RATE_HZ = 10.0  # how often it looks
 # iPhone wide camera: about 67° horizontal field of view.
 FOCAL_OVER_WIDTH = 0.755
 
@@ -58,6 +70,18 @@ class SynthConfig:
         None  # (share of the demo, frames): the phone turns away from the scene
     )
     rrd: bool = False
+    # "phone": auto exposure and white balance, highlights, textures, motion blur, rolling shutter,
+    # the apps' video bitrates, LiDAR that smooths edges and loses dark and shiny surfaces,
+    # distractors on the table, a hand that wraps the object. "none": the easy case.
+    realism: str = "phone"
+    distractors: int | None = None  # objects on the table the task does not use; None: 1–2 with phone
+    camera: PhoneCamera = field(default_factory=PhoneCamera)
+
+    def __post_init__(self) -> None:
+        if self.realism not in REALISM:
+            raise ValueError(f"unknown realism {self.realism!r} (choose from {', '.join(REALISM)})")
+        if self.realism == "phone" and self.depth_noise == DepthNoise():
+            self.depth_noise = DepthNoise.phone()
 
 
 @dataclass
@@ -73,6 +97,7 @@ class CaptureMotion:
     objects: dict[int, tuple[ObjectModel, np.ndarray]]  # instance id → (model, X_WO (N, 4, 4))
     hand: np.ndarray | None = None  # (N, 4, 4) X_WH
     hand_visible: np.ndarray | None = None
+    X_SH: np.ndarray | None = None  # (4, 4) the hand in the source frame while it holds it
     info: dict = field(default_factory=dict)
 
 
@@ -95,7 +120,7 @@ def demo_motion(
     config: SynthConfig, index: int, source: ObjectModel, target: ObjectModel, rng: np.random.Generator
 ) -> CaptureMotion:
     """Sample a demonstration: the task's motion placed on a table, seen by a held phone."""
-    task = TASKS[config.task]
+    task = task_spec(config.task)
     motion = plan_demo(task, source, target, rng, config.fps, config.duration)
     X_WTab = _table_pose(rng)
     X_WT = X_WTab @ motion.X_TabT
@@ -117,6 +142,8 @@ def demo_motion(
     )
     X_WS, info = _slip(config, motion, X_WS, X_WT, rng)
     X_WC = _look_away(config, X_WC)
+    objects = {SOURCE: (source, X_WS), TARGET: (target, np.repeat(X_WT[None], n, axis=0))}
+    objects.update(_distractors(config, rng, X_WTab, X_WC[0], objects, X_WT @ motion.X_TH))
     return CaptureMotion(
         capture_id=f"demo_{index:03d}",
         kind="demo",
@@ -124,9 +151,10 @@ def demo_motion(
         X_WTab=X_WTab,
         X_WC=X_WC,
         X_WC_reported=arkit_error(rng, motion.times, config.drift_m, np.radians(config.drift_deg)) @ X_WC,
-        objects={SOURCE: (source, X_WS), TARGET: (target, np.repeat(X_WT[None], n, axis=0))},
+        objects=objects,
         hand=X_WT @ motion.X_TH,
         hand_visible=motion.hand_visible,
+        X_SH=invert(motion.X_TS[motion.grasp_frame]) @ motion.X_TH[motion.grasp_frame],
         info={
             "grasp_frame": motion.grasp_frame,
             "release_frame": motion.release_frame,
@@ -136,6 +164,29 @@ def demo_motion(
             **info,
         },
     )
+
+
+def _distractors(config: SynthConfig, rng, X_WTab, X_WC0, objects: dict, X_WH: np.ndarray) -> dict:
+    """Distractor objects placed clear of the target, the source's path and the hand's (phone realism)."""
+    count = config.distractors
+    if count is None:
+        count = int(rng.integers(1, 3)) if config.realism == "phone" else 0
+    if count <= 0:
+        return {}
+    from spot_pipeline.synth.distractors import place_distractors
+
+    X_TabW = invert(X_WTab)
+    keep_out = []
+    for model, X_WO in objects.values():
+        radius = float(np.linalg.norm(model.mesh.vertices[:, :2], axis=1).max())
+        for X in X_WO[:: max(len(X_WO) // 40, 1)]:
+            keep_out.append((transform_points(X_TabW @ X, np.zeros((1, 3)))[0, :2], radius))
+    for X in X_WH[:: max(len(X_WH) // 40, 1)]:
+        keep_out.append((transform_points(X_TabW @ X, np.zeros((1, 3)))[0, :2], 0.06))
+    K_rgb, _ = _intrinsics(config, np.random.default_rng(0))
+    placed = place_distractors(rng, count, X_WTab, keep_out, X_WC0, K_rgb, config.rgb_size)
+    n = len(next(iter(objects.values()))[1])
+    return {DISTRACTOR + k: (model, np.repeat(X[None], n, axis=0)) for k, (model, X) in enumerate(placed)}
 
 
 def _slip(config: SynthConfig, motion, X_WS: np.ndarray, X_WT: np.ndarray, rng: np.random.Generator):
@@ -202,22 +253,113 @@ class CaptureRenderer:
         self.K_rgb, self.K_depth = _intrinsics(config, rng)
         self.seed = int(rng.integers(1 << 62))
         self.env = Environment(motion.X_WTab, seed=int(rng.integers(1 << 30)))
-        self.meshes = {i: MeshData.from_trimesh(model.mesh) for i, (model, _) in motion.objects.items()}
-        self.hand = MeshData.from_trimesh(hand_mesh()) if motion.hand is not None else None
+        self.phone = config.realism == "phone"
+        if self.phone:
+            self.meshes = {i: MeshData.from_model(model) for i, (model, _) in motion.objects.items()}
+        else:
+            self.meshes = {i: MeshData.from_trimesh(model.mesh) for i, (model, _) in motion.objects.items()}
+        self.hand = self._hand_mesh() if motion.hand is not None else None
+        if self.phone:
+            n = len(motion.times)
+            metered = np.unique(np.r_[np.arange(0, n, max(round(config.fps / METER_RATE_HZ), 1)), n - 1])
+            readings = np.stack([self._meter(int(i)) for i in metered])
+            meter = np.stack([np.interp(np.arange(n), metered, readings[:, c]) for c in range(3)], axis=1)
+            self.exposure = plan_exposure(
+                meter, config.fps, np.random.default_rng([self.seed, 1]), config.camera
+            )
+            self.windows = exposure_windows(
+                config.rgb_size[1], self.exposure.shutter_s, config.camera.readout_s
+            )
+
+    def _hand_mesh(self) -> MeshData:
+        """The old free hand for the easy case; with phone realism a hand and forearm that wrap the source."""
+        if not self.phone or self.motion.X_SH is None:
+            return MeshData.from_trimesh(hand_mesh())
+        from spot_pipeline.synth.hand import grasp_hand_mesh
+
+        source = self.motion.objects[SOURCE][0].mesh
+        return MeshData.from_trimesh(
+            grasp_hand_mesh(source, self.motion.X_SH, seed=self.seed % (1 << 30)), SKIN
+        )
+
+    def _scene(self, i: int, t: float | None = None) -> FrameScene:
+        """The scene of frame i, or at time t within frame i's exposure (poses interpolated)."""
+        motion = self.motion
+        objects = [
+            (inst, self.meshes[inst], _pose_at(X_WO, motion.times, i, t))
+            for inst, (_, X_WO) in motion.objects.items()
+        ]
+        if self.hand is not None and motion.hand_visible[i]:
+            objects.append((HAND, self.hand, _pose_at(motion.hand, motion.times, i, t)))
+        return FrameScene(self.env, objects)
+
+    def _meter(self, i: int) -> np.ndarray:
+        """The mean linear radiance (3,) a small image of frame i sees: what auto exposure follows."""
+        size = METER_SIZE
+        K = scale_intrinsics(self.K_rgb, self.config.rgb_size, size)
+        return (
+            self._scene(i).cast(K, *size, self.motion.X_WC[i], shade="phone").rgb.reshape(-1, 3).mean(axis=0)
+        )
 
     def render(self, i: int) -> tuple[np.ndarray, ...]:
         """Frame i: RGB (H, W, 3) uint8, depth (h, w) m, confidence (h, w), masks at both sizes."""
         motion, config = self.motion, self.config
         rng = np.random.default_rng([self.seed, i])  # per frame: any frame can be made alone
-        objects = [(inst, self.meshes[inst], X_WO[i]) for inst, (_, X_WO) in motion.objects.items()]
-        if self.hand is not None and motion.hand_visible[i]:
-            objects.append((HAND, self.hand, motion.hand[i]))
-        scene = FrameScene(self.env, objects)
+        if self.phone:
+            return self._render_phone(i, rng)
+        scene = self._scene(i)
         view = scene.cast(self.K_rgb, *config.rgb_size, motion.X_WC[i], shade=True)
         rgb = rgb_sensor(view.rgb, rng)
         depth, confidence = lidar_depth(view.depth, config.depth_size, rng, config.depth_noise)
         labels = scene.cast(self.K_depth, *config.depth_size, motion.X_WC[i], shade=False)
         return rgb, depth, confidence, labels.instance, view.instance
+
+    def _sample_motion(self, i: int, t: float) -> dict[int, np.ndarray]:
+        """Per instance, the map from frame i's camera at its time into the camera at time t."""
+        motion = self.motion
+        X_CtW = invert(_pose_at(motion.X_WC, motion.times, i, t))
+        X_WCi = motion.X_WC[i]
+        out = {-1: X_CtW @ X_WCi}
+        tracks = {inst: X_WO for inst, (_, X_WO) in motion.objects.items()}
+        if motion.hand is not None:
+            tracks[HAND] = motion.hand
+        for inst, X_WO in tracks.items():
+            out[inst] = X_CtW @ _pose_at(X_WO, motion.times, i, t) @ invert(X_WO[i]) @ X_WCi
+        return out
+
+    def _render_phone(self, i: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        """Frame i through the phone: sub-frame samples blended row by row, then the camera and LiDAR."""
+        motion, config = self.motion, self.config
+        (w, h) = config.rgb_size
+        scene = self._scene(i)
+        view = scene.cast(self.K_rgb, w, h, motion.X_WC[i], shade="phone")
+        offsets, weights = self.windows
+        motions = [self._sample_motion(i, float(motion.times[i]) + float(dt)) for dt in offsets]
+        radiance = blur_and_skew(view.rgb, view.depth, view.instance, self.K_rgb, motions, weights)
+        plan = self.exposure
+        rgb = camera_image(
+            radiance, plan.exposure[i], plan.white_balance[i], plan.gain[i], rng, config.camera
+        )
+        depth, confidence = lidar_depth(
+            view.depth,
+            config.depth_size,
+            rng,
+            config.depth_noise,
+            reflectance=view.reflectance,
+            glare=view.glare,
+            focal_px=float(self.K_depth[0, 0]),
+        )
+        labels = scene.cast(self.K_depth, *config.depth_size, motion.X_WC[i], shade=False)
+        return rgb, depth, confidence, labels.instance, view.instance
+
+
+def _pose_at(X: np.ndarray, times: np.ndarray, i: int, t: float | None) -> np.ndarray:
+    """Pose of a per-frame trajectory (N, 4, 4) at frame i, or at time t near it (interpolated)."""
+    if t is None or len(times) < 2:
+        return X[i]
+    j = int(np.clip(np.searchsorted(times, t) - 1, 0, len(times) - 2))
+    s = float(np.clip((t - times[j]) / (times[j + 1] - times[j]), 0.0, 1.0))
+    return interpolate(X[j], X[j + 1], s)
 
 
 def render_capture(
@@ -225,7 +367,8 @@ def render_capture(
 ) -> None:
     """Render and write a capture frame by frame, with its ground truth beside it."""
     renderer = CaptureRenderer(config, motion, rng)
-    writer = make_writer(config.fmt, path, config.fps, config.rgb_size, config.depth_size)
+    bits = config.camera.video_bits_per_pixel if config.realism == "phone" else None
+    writer = make_writer(config.fmt, path, config.fps, config.rgb_size, config.depth_size, bits)
     for sub in ("masks", "masks_rgb"):
         (gt_dir / sub).mkdir(parents=True, exist_ok=True)
     t0 = float(rng.uniform(100.0, 5000.0))  # the phone's uptime clock
@@ -255,10 +398,14 @@ def _write_ground_truth(config, motion: CaptureMotion, gt_dir: Path, K_rgb, K_de
         "X_WC_reported": motion.X_WC_reported,
         "X_WTab": motion.X_WTab,
     }
-    names = {}
+    names, distractors = {}, {}
     for inst, (model, X_WO) in motion.objects.items():
-        role = {SOURCE: "source", TARGET: "target"}[inst] if motion.kind == "demo" else "object"
-        names[role] = model.name
+        if inst >= DISTRACTOR:
+            role = INSTANCE_NAMES[inst]
+            distractors[role] = model.name
+        else:
+            role = {SOURCE: "source", TARGET: "target"}[inst] if motion.kind == "demo" else "object"
+            names[role] = model.name
         arrays[f"X_WO_{role}"] = X_WO
         arrays[f"X_CO_{role}"] = X_CW @ X_WO
     if motion.hand is not None:
@@ -282,6 +429,8 @@ def _write_ground_truth(config, motion: CaptureMotion, gt_dir: Path, K_rgb, K_de
         "K_rgb": K_rgb.tolist(),
         "K_depth": K_depth.tolist(),
         "objects": names,
+        "distractors": distractors,
+        "realism": config.realism,
         "instance_ids": instance_ids,
         "depth_noise": {
             "sigma_base_m": config.depth_noise.sigma_base_m,
@@ -302,7 +451,7 @@ def capture_path(out: Path, kind: str, capture_id: str, fmt: str) -> Path:
 
 def write_manifest(config: SynthConfig, out: Path, source: ObjectModel, target: ObjectModel) -> None:
     """A ready spot.yaml for the generated folder."""
-    task = TASKS[config.task]
+    task = task_spec(config.task)
     lines = [f"task: {task.name}", f"description: {task.description}", "objects:"]
     for role, model in (("source", source), ("target", target)):
         symmetry = ", symmetry: z" if model.symmetric_about_z else ""
@@ -322,11 +471,10 @@ def write_manifest(config: SynthConfig, out: Path, source: ObjectModel, target: 
 
 def generate(config: SynthConfig, out: Path) -> dict:
     """Write demos, scans, meshes, manifest and ground truth into `out`; deterministic per seed."""
-    if config.task not in TASKS:
-        raise ValueError(f"unknown task {config.task!r} (tasks: {', '.join(TASKS)})")
+    task_spec(config.task)  # an unknown task fails here, before anything is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    source, target = task_objects(TASKS[config.task])
+    source, target = task_objects(task_spec(config.task))
     (out / "gt" / "meshes").mkdir(parents=True, exist_ok=True)
     for model in (source, target):
         model.mesh.export(out / "gt" / "meshes" / f"{model.name}.ply")

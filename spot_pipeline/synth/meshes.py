@@ -12,10 +12,27 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from spot_pipeline.synth.texture import value_noise
+from spot_pipeline.synth.texture import printed_text, value_noise
 
 SECTIONS = 72
 MAX_EDGE = 0.01  # subdivide so that vertex colours can carry a pattern
+
+
+Albedo = Callable[[np.ndarray], np.ndarray]  # object-frame points (N, 3) → RGB albedo (N, 3) in [0, 1]
+
+
+@dataclass(frozen=True)
+class Material:
+    """How a surface reflects light beyond its albedo (Blinn-Phong), as the phone-realism renderer uses it."""
+
+    specular: float = 0.0  # strength of the highlight: 0 matte (cork, cardboard) … ~0.8 polished metal
+    shininess: float = 30.0  # Blinn-Phong exponent: ~10 satin plastic, ~60 glaze, ~150 polished metal
+
+
+MATTE = Material()
+GLAZE = Material(specular=0.5, shininess=60.0)
+METAL = Material(specular=0.8, shininess=120.0)
+PLASTIC = Material(specular=0.25, shininess=15.0)
 
 
 @dataclass
@@ -27,6 +44,9 @@ class ObjectModel:
     points: dict[str, np.ndarray] = field(default_factory=dict)
     dims: dict[str, float] = field(default_factory=dict)
     symmetric_about_z: bool = False  # the shape is a solid of revolution about its z axis
+    # Albedo evaluated per pixel by the phone-realism renderer (the vertex colours sample it at 1 cm).
+    albedo: Albedo | None = None
+    material: Material = MATTE
 
 
 def _cylinder(radius: float, z0: float, z1: float, sections: int = SECTIONS) -> trimesh.Trimesh:
@@ -60,6 +80,24 @@ def _finish(parts_union: trimesh.Trimesh, colour: Callable[[np.ndarray], np.ndar
     return mesh
 
 
+def finish_model(
+    name: str,
+    parts_union: trimesh.Trimesh,
+    albedo: Albedo,
+    material: Material = MATTE,
+    symmetric_about_z: bool = False,
+) -> ObjectModel:
+    """An object model from a watertight mesh and its albedo: subdivided, vertex-coloured, measured."""
+    mesh = _finish(parts_union, albedo)
+    dims = {
+        "height": float(mesh.bounds[1, 2]),
+        "radius": float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max()),
+    }
+    return ObjectModel(
+        name, mesh, dims=dims, symmetric_about_z=symmetric_about_z, albedo=albedo, material=material
+    )
+
+
 def _palette(base, accent, pattern: np.ndarray, grain: np.ndarray) -> np.ndarray:
     base, accent = np.asarray(base, float), np.asarray(accent, float)
     mix = pattern[:, None]
@@ -83,11 +121,20 @@ def mug() -> ObjectModel:
             [0.12, 0.32, 0.72], [0.95, 0.93, 0.88], np.maximum(band, dots), value_noise(p, 30.0, seed=12)
         )
 
+    def albedo(p):
+        # A printed line of text on the band, opposite the handle.
+        around = np.arctan2(p[:, 1], p[:, 0])
+        on_band = (np.abs(p[:, 2] - 0.05) < 0.008) & (np.abs(np.abs(around) - np.pi) < 1.2)
+        text = printed_text(around * r, p[:, 2] - 0.042, seed=13) * on_band
+        return np.where(text[:, None] > 0, [0.1, 0.15, 0.4], colour(p))
+
     return ObjectModel(
         "mug",
         _finish(body, colour),
         points={"handle": np.array([r + 0.028, 0, h * 0.5]), "rim_center": np.array([0, 0, h])},
         dims={"radius": r, "height": h, "inner_radius": r - wall},
+        albedo=albedo,
+        material=GLAZE,
     )
 
 
@@ -110,6 +157,7 @@ def coaster() -> ObjectModel:
         points={"top": np.array([0, 0, h])},
         dims={"radius": r, "height": h},
         symmetric_about_z=True,
+        albedo=colour,
     )
 
 
@@ -142,7 +190,12 @@ def plant() -> ObjectModel:
         return terracotta * (1 - leaf[:, None]) + green * leaf[:, None]
 
     return ObjectModel(
-        "plant", _finish(body, colour), points={"base": np.zeros(3)}, dims={"radius": r, "pot_height": h}
+        "plant",
+        _finish(body, colour),
+        points={"base": np.zeros(3)},
+        dims={"radius": r, "pot_height": h},
+        albedo=colour,
+        material=Material(specular=0.1, shininess=10.0),
     )
 
 
@@ -164,6 +217,8 @@ def vase(clearance: float = 0.004) -> ObjectModel:
         points={"opening": np.array([0, 0, h]), "floor": np.array([0, 0, floor])},
         dims={"inner_radius": inner, "height": h, "floor": floor, "clearance": clearance},
         symmetric_about_z=True,
+        albedo=colour,
+        material=GLAZE,
     )
 
 
@@ -186,11 +241,20 @@ def kettle() -> ObjectModel:
         stripes = (np.sin(80 * p[:, 2]) > 0.85).astype(float)
         return _palette([0.75, 0.12, 0.1], [0.95, 0.95, 0.95], stripes, value_noise(p, 30.0, seed=51))
 
+    def albedo(p):
+        # A maker's plate of small print on the body's side, away from the handle.
+        around = np.arctan2(p[:, 1], p[:, 0])
+        on_plate = (np.abs(p[:, 2] - 0.035) < 0.012) & (np.abs(around - 0.5 * np.pi) < 0.5)
+        text = printed_text(around * r, p[:, 2] - 0.023, seed=53) * on_plate
+        return np.where(text[:, None] > 0, [0.95, 0.9, 0.75], colour(p))
+
     return ObjectModel(
         "kettle",
         _finish(body, colour),
         points={"spout_tip": tip, "handle": np.array([-r * 0.9 - 0.05, 0, 0.09])},
         dims={"radius": r, "height": h},
+        albedo=albedo,
+        material=GLAZE,
     )
 
 
@@ -209,6 +273,8 @@ def plate() -> ObjectModel:
         points={"rim": np.array([-r, 0, 0.014])},
         dims={"radius": r, "height": 0.016},
         symmetric_about_z=True,
+        albedo=colour,
+        material=GLAZE,
     )
 
 
@@ -238,6 +304,8 @@ def oven() -> ObjectModel:
             "depth": depth,
             "height": height,
         },
+        albedo=colour,
+        material=Material(specular=0.45, shininess=40.0),  # brushed steel
     )
 
 

@@ -18,6 +18,16 @@ class DepthNoise:
     dropout_at_edges: float = 0.35
     max_holes: int = 3
     max_range_m: float = 5.0
+    # The phone model (`phone()`): ARKit's depth map is a smoothed fusion of a sparse LiDAR grid, so
+    # edges are ramps over about a degree of view; dark and mirror-like surfaces return too little light.
+    edge_smoothing_deg: float = 0.0  # Gaussian sigma of the smoothing across edges, as a view angle
+    dark_reflectance: float = 0.0  # linear albedo below which returns fade out (dropouts, low confidence)
+    glare_dropout: float = 0.0  # dropout probability on a surface as mirror-like as polished metal
+
+    @classmethod
+    def phone(cls) -> DepthNoise:
+        """The LiDAR depth as an iPhone app records it: smoothed edges, dark and shiny dropouts."""
+        return cls(edge_smoothing_deg=0.35, dark_reflectance=0.035, glare_dropout=0.6)
 
     def sigma(self, z: np.ndarray) -> np.ndarray:
         """Standard deviation of the depth noise at depth z (metres)."""
@@ -25,13 +35,20 @@ class DepthNoise:
 
 
 def lidar_depth(
-    fine_depth: np.ndarray, size: tuple[int, int], rng: np.random.Generator, model: DepthNoise
+    fine_depth: np.ndarray,
+    size: tuple[int, int],
+    rng: np.random.Generator,
+    model: DepthNoise,
+    reflectance: np.ndarray | None = None,
+    glare: np.ndarray | None = None,
+    focal_px: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sensor depth (h, w) float32 metres (0 = invalid, millimetre steps) and confidence 0/1/2.
 
     `fine_depth` is the true z-depth seen by the RGB camera at a finer resolution; each LiDAR
     pixel averages its footprint, so pixels straddling an edge get in-between depths, the
-    flying pixels of the real sensor.
+    flying pixels of the real sensor. The phone model also takes the surfaces' linear albedo
+    luminance and glare at the fine resolution, and the depth map's focal length (pixels).
     """
     w, h = size
     fine = fine_depth.astype(np.float32)
@@ -45,6 +62,8 @@ def lidar_depth(
     spread_fine = cv2.dilate(fine, kernel) - cv2.erode(far, kernel)
     spread = cv2.resize(spread_fine, (w, h), interpolation=cv2.INTER_NEAREST)
     spread[area < 0.999] = np.inf
+    if model.edge_smoothing_deg > 0 and focal_px is not None:
+        z = _smooth_across_edges(z, area > 0, focal_px * np.tan(np.radians(model.edge_smoothing_deg)))
 
     white = rng.standard_normal((h, w), dtype=np.float32)
     correlated = cv2.GaussianBlur(rng.standard_normal((h, w), dtype=np.float32), (0, 0), 2.0) * 2.5
@@ -58,13 +77,45 @@ def lidar_depth(
         centre = (int(rng.integers(0, w)), int(rng.integers(0, h)))
         axes = (int(rng.integers(2, 7)), int(rng.integers(2, 7)))
         cv2.ellipse(holes, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
-    invalid = (area < 0.5) | dropped | holes.astype(bool) | (z > model.max_range_m)
+    weak = _weak_returns(fine, (w, h), rng, model, reflectance, glare)
+    invalid = (area < 0.5) | dropped | holes.astype(bool) | (z > model.max_range_m) | (weak > 0.5)
 
     depth = np.where(invalid, 0.0, np.round(np.clip(noisy, 0, None) * 1000.0) / 1000.0).astype(np.float32)
     confidence = np.full((h, w), 2, np.uint8)
-    confidence[near_edge | (spread > 0.005) | (z > 2.5)] = 1
+    confidence[near_edge | (spread > 0.005) | (z > 2.5) | (weak > 0.2)] = 1
     confidence[(spread > 0.05) | (depth == 0) | (z > 4.0)] = 0
     return depth, confidence
+
+
+def _smooth_across_edges(z: np.ndarray, valid: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian smoothing of the valid depths, blind to edges (normalised convolution)."""
+    weight = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma_px)
+    blurred = cv2.GaussianBlur(np.where(valid, z, 0).astype(np.float32), (0, 0), sigma_px)
+    return np.where(valid, blurred / np.maximum(weight, 1e-6), 0.0).astype(np.float32)
+
+
+def _weak_returns(
+    fine: np.ndarray,
+    size: tuple[int, int],
+    rng: np.random.Generator,
+    model: DepthNoise,
+    reflectance: np.ndarray | None,
+    glare: np.ndarray | None,
+) -> np.ndarray:
+    """Per depth pixel, how weak the LiDAR return is (0 fine … 1 lost), in blotches as on a phone."""
+    w, h = size
+    if reflectance is None or (model.dark_reflectance <= 0 and model.glare_dropout <= 0):
+        return np.zeros((h, w), np.float32)
+    seen = fine > 0
+    dark = (
+        np.clip(1.0 - reflectance / max(model.dark_reflectance, 1e-6), 0, 1) if model.dark_reflectance else 0
+    )
+    shiny = model.glare_dropout * np.clip((glare - 0.4) / 0.4, 0, 1) if glare is not None else 0
+    p = np.where(seen, np.maximum(dark, shiny), 0).astype(np.float32)
+    p = cv2.resize(p, (w, h), interpolation=cv2.INTER_AREA)
+    field = cv2.GaussianBlur(rng.standard_normal((h, w), dtype=np.float32), (0, 0), 1.5) * 3.0
+    chance = 0.5 + 0.5 * np.tanh(field)  # about uniform on [0, 1], correlated over a few pixels
+    return np.where(chance < p, 1.0, p * 0.5).astype(np.float32)
 
 
 def rgb_sensor(rgb: np.ndarray, rng: np.random.Generator, noise: float = 1.5 / 255) -> np.ndarray:

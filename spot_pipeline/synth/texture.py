@@ -41,3 +41,21 @@ def value_noise(points: np.ndarray, scale: float, seed: int = 0, octaves: int = 
         total += weight * value
         weight_sum += weight
     return total / weight_sum
+
+
+def printed_text(u: np.ndarray, v: np.ndarray, seed: int = 0, glyph_m: float = 0.003) -> np.ndarray:
+    """Print-like marks (N,) 0/1 on surface coordinates u, v (metres): lines of glyph-sized blocks.
+
+    Lines are two glyphs tall with a gap between them; words are runs of glyphs with spaces; each
+    glyph lights a random half of its 2 × 3 cells, like the strokes of small letters on a label.
+    """
+    u = np.asarray(u, np.float64) / glyph_m + 1000.0
+    v = np.asarray(v, np.float64) / glyph_m + 1000.0
+    line, row_in_line = np.divmod(np.floor(v).astype(np.int64), 3)
+    glyph = np.floor(u).astype(np.int64)
+    zero = np.zeros_like(glyph)
+    space = _lattice(glyph, line, zero + 1, seed) < 0.22
+    column, row = np.floor((u - glyph) * 2).astype(np.int64), np.floor((v - np.floor(v)) * 3).astype(np.int64)
+    stroke = _lattice(glyph * 2 + column, (line * 3 + row_in_line) * 3 + row, zero + 2, seed) < 0.5
+    short_line = _lattice(zero, line, zero + 3, seed) < 0.15
+    return ((row_in_line < 2) & ~space & stroke & ~short_line).astype(np.float64)

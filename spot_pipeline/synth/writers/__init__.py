@@ -33,17 +33,26 @@ class CaptureWriter(Protocol):
 
 
 def make_writer(
-    fmt: str, path: Path, fps: float, rgb_size: tuple[int, int], depth_size: tuple[int, int]
+    fmt: str,
+    path: Path,
+    fps: float,
+    rgb_size: tuple[int, int],
+    depth_size: tuple[int, int],
+    video_bits_per_pixel: float | None = None,
 ) -> CaptureWriter:
-    """A writer for `stray` (Stray Scanner folder), `r3d` (Record3D file) or `folder` (plain)."""
+    """A writer for `stray` (Stray Scanner folder), `r3d` (Record3D file) or `folder` (plain).
+
+    `video_bits_per_pixel`: compress the RGB as the app does at its bitrate (HEVC for Stray, JPEG
+    quality for Record3D); None keeps the easy case's near-lossless settings. Plain folders are PNG.
+    """
     if fmt == "stray":
         from spot_pipeline.synth.writers.stray import StrayWriter
 
-        return StrayWriter(path, fps, rgb_size, depth_size)
+        return StrayWriter(path, fps, rgb_size, depth_size, video_bits_per_pixel)
     if fmt == "r3d":
         from spot_pipeline.synth.writers.record3d import Record3DWriter
 
-        return Record3DWriter(path, fps, rgb_size, depth_size)
+        return Record3DWriter(path, fps, rgb_size, depth_size, video_bits_per_pixel)
     if fmt == "folder":
         from spot_pipeline.synth.writers.folder import FolderWriter
 

@@ -16,8 +16,17 @@ from spot_pipeline.geometry import camera_cv_to_gl, pose_to_quat
 class Record3DWriter:
     """Streams frames into a Record3D capture: ARKit/OpenGL camera axes, column-major K."""
 
-    def __init__(self, path: Path, fps: float, rgb_size: tuple[int, int], depth_size: tuple[int, int]):
+    def __init__(
+        self,
+        path: Path,
+        fps: float,
+        rgb_size: tuple[int, int],
+        depth_size: tuple[int, int],
+        video_bits_per_pixel: float | None = None,
+    ):
         self.path = Path(path)
+        # Record3D stores JPEGs; at a phone's video bitrate the quality setting is about 75.
+        self.jpeg_quality = 90 if video_bits_per_pixel is None else 75
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.zip = zipfile.ZipFile(self.path, "w", compression=zipfile.ZIP_STORED)
         self.fps, self.rgb_size, self.depth_size = fps, rgb_size, depth_size
@@ -28,7 +37,9 @@ class Record3DWriter:
 
     def add_frame(self, index, timestamp, rgb, depth_m, confidence, K_rgb, X_WC) -> None:
         """Write the JPEG, the LZFSE depth (float32 m) and confidence (uint8) of one frame."""
-        ok, jpg = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        ok, jpg = cv2.imencode(
+            ".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality]
+        )
         assert ok
         self.zip.writestr(f"rgbd/{index}.jpg", jpg.tobytes())
         self.zip.writestr(f"rgbd/{index}.depth", lzfse.compress(depth_m.astype("<f4").tobytes()))

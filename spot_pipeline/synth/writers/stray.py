@@ -18,7 +18,14 @@ VIDEO_CODEC = "libx265"
 class StrayWriter:
     """Streams frames into a Stray Scanner capture folder."""
 
-    def __init__(self, path: Path, fps: float, rgb_size: tuple[int, int], depth_size: tuple[int, int]):
+    def __init__(
+        self,
+        path: Path,
+        fps: float,
+        rgb_size: tuple[int, int],
+        depth_size: tuple[int, int],
+        video_bits_per_pixel: float | None = None,
+    ):
         self.path = Path(path)
         (self.path / "depth").mkdir(parents=True, exist_ok=True)
         (self.path / "confidence").mkdir(exist_ok=True)
@@ -27,7 +34,14 @@ class StrayWriter:
         self.stream = self.container.add_stream(VIDEO_CODEC, rate=round(fps))
         self.stream.width, self.stream.height = rgb_size
         self.stream.pix_fmt = "yuv420p"
-        self.stream.options = {"preset": "ultrafast", "crf": "23", "x265-params": "log-level=error"}
+        if video_bits_per_pixel is None:
+            self.stream.options = {"preset": "ultrafast", "crf": "23", "x265-params": "log-level=error"}
+        else:  # constant bitrate, as the app's encoder: quality then drops with motion and detail
+            kbps = max(int(video_bits_per_pixel * rgb_size[0] * rgb_size[1] * fps / 1000), 50)
+            self.stream.options = {
+                "preset": "fast",
+                "x265-params": f"log-level=error:bitrate={kbps}:vbv-maxrate={kbps}:vbv-bufsize={kbps}",
+            }
         self.odometry = open(self.path / "odometry.csv", "w")
         self.odometry.write(ODOMETRY_HEADER + "\n")
         self.K: np.ndarray | None = None
