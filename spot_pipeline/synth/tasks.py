@@ -1,12 +1,15 @@
-"""The four tasks: object layouts, key poses of the source in the target frame, grasps, constraints."""
+"""The tasks: object layouts, key poses of the source in the target frame, grasps, constraints; the four
+procedural tasks and a pick and place between any two YCB objects."""
 
 from __future__ import annotations
 
 import itertools
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import compose, interpolate, invert, make_pose
@@ -18,6 +21,7 @@ from spot_pipeline.synth.trajectory import (
     sample_key_poses,
     tremor,
 )
+from spot_pipeline.synth.ycb import load_ycb, resolve_ycb, short_name, side_grasp
 
 
 def _yaw(angle: float) -> np.ndarray:
@@ -260,6 +264,132 @@ def _oven_constraints(src, tgt) -> dict:
     }
 
 
+# --- pick and place, any two YCB objects ---------------------------------------------------
+
+YCB_TASK_PREFIX = "ycb:"
+_CONTAINERS = ("bowl", "mug", "cups", "pitcher")  # a source goes in these, on everything else
+_RAY_POINTS = 2500  # vertices of each mesh used while searching where the source goes
+
+
+def _first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, direction) -> np.ndarray:
+    """(N,) height of the first surface each vertical ray from `origins` meets; NaN where it meets none."""
+    directions = np.tile(np.asarray(direction, float), (len(origins), 1))
+    hits, rays, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+    out = np.full(len(origins), np.nan)
+    out[rays] = hits[:, 2]
+    return out
+
+
+def _vertices(mesh: trimesh.Trimesh, count: int | None) -> np.ndarray:
+    return mesh.vertices if count is None else mesh.vertices[:: max(1, len(mesh.vertices) // count)]
+
+
+def place_height(src: ObjectModel, tgt: ObjectModel, xy, yaw: float, count: int | None = None) -> float:
+    """Height of the source's base, lowered upright at `xy` turned by `yaw` (target frame), when it first
+    touches the target: the table (0) if nothing of the target is under it. `count`: vertices to use of
+    each mesh (None: all)."""
+    R = _yaw(yaw)
+    top = float(tgt.mesh.bounds[1, 2] + src.mesh.bounds[1, 2] + 1.0)
+    # Coming down, each source vertex meets the target's uppermost surface under it ...
+    p = _vertices(src.mesh, count) @ R.T + [xy[0], xy[1], 0.0]
+    under = _first_hits(tgt.mesh, np.c_[p[:, :2], np.full(len(p), top)], [0, 0, -1]) - p[:, 2]
+    # ... and each target vertex meets the source's lowest surface over it (a thin rim between vertices).
+    q = (_vertices(tgt.mesh, count) - [xy[0], xy[1], 0.0]) @ R
+    over = q[:, 2] - _first_hits(src.mesh, np.c_[q[:, :2], np.full(len(q), -top)], [0, 0, 1])
+    lifts = np.r_[under, over]
+    return float(max(0.0, lifts[~np.isnan(lifts)].max(initial=0.0)))
+
+
+def place_xy(src: ObjectModel, tgt: ObjectModel, yaw: float) -> np.ndarray:
+    """Where over the target the source goes: near the footprint's centre, the lowest place where the
+    target holds it up (into a cup rather than on its rim; on a drill rather than in its grip's hole), a
+    centimetre off-centre costing as much as a millimetre of height."""
+    half = min(tgt.dims.get("half_x", tgt.dims["radius"]), tgt.dims.get("half_y", tgt.dims["radius"]))
+    for reach, steps in ((0.3, 3), (0.8, 5)):  # the wider search only where nothing near the centre holds it
+        grid = np.linspace(-reach * half, reach * half, steps)
+        candidates = np.array([[x, y] for x in grid for y in grid])
+        heights = np.array([place_height(src, tgt, c, yaw, _RAY_POINTS) for c in candidates])
+        cost = np.where(heights > 0.001, heights + 0.1 * np.linalg.norm(candidates, axis=1), np.inf)
+        if np.isfinite(cost).any():
+            return candidates[int(np.argmin(cost))]
+    return np.zeros(2)
+
+
+def _fingers(src: ObjectModel) -> np.ndarray:
+    """The hand's finger direction in the source frame: into the −y side, or over the top along +x."""
+    return np.array([0.0, 1.0, 0.0]) if side_grasp(src) else np.array([1.0, 0.0, 0.0])
+
+
+def _place_layout(rng, src, tgt) -> Layout:
+    # Far enough apart that the two never overlap; fingers towards the target, so that the hand and
+    # forearm stay on the far side of the source while it is put down.
+    near = max(0.2, src.dims["radius"] + tgt.dims["radius"] + 0.04)
+    f = _fingers(src)
+    towards = float(np.arctan2(f[1], f[0]))
+    return _side_layout(
+        rng, (near, near + 0.1), lambda angle: angle + np.pi - towards + rng.uniform(-0.3, 0.3)
+    )
+
+
+def _place_motion(rng, src, tgt, X_TS0, speed) -> Motion:
+    p0, yaw0 = X_TS0[:3, 3], _yaw_of(X_TS0)
+    yaw_f = yaw0 + rng.uniform(-0.5, 0.5)
+    xy = place_xy(src, tgt, yaw_f) + rng.uniform(-0.004, 0.004, 2)
+    z = place_height(src, tgt, xy, yaw_f)
+    # The carry passes over the target's highest point; the lift rises at least to that height.
+    carry = max(z, float(tgt.mesh.bounds[1, 2])) + rng.uniform(0.03, 0.06)
+    lift = max(rng.uniform(0.08, 0.15), carry)
+    travel = np.linalg.norm(p0[:2] - xy)
+    keys = [
+        KeyPose(X_TS0, 0.0, "grasp"),
+        KeyPose(_pose([*p0[:2], p0[2] + lift], yaw0), max(lift / 0.12, 1.0) * 0.8 * speed, "lift"),
+        KeyPose(_pose([*xy, carry], yaw_f), max(travel / 0.22, 1.0) * speed, "carry"),
+        KeyPose(_pose([*xy, z + 0.012], yaw_f), max((carry - z) / 0.08, 1.0) * 0.8 * speed, "lower"),
+        KeyPose(_pose([*xy, z], yaw_f), 0.5 * speed, "place"),
+    ]
+    return Motion(keys)
+
+
+def _place_grasp(src) -> Grasp:
+    return Grasp(_hand_pose(src.points["grasp"], _fingers(src)))
+
+
+def _place_constraints(src, tgt) -> dict:
+    xy = place_xy(src, tgt, 0.0)
+    return {
+        "placement_tolerance_m": 0.02,
+        "upright_max_deg": 10.0,
+        "target_top_z": place_height(src, tgt, xy, 0.0),  # where the source's base rests (unturned)
+        "place_xy": xy.tolist(),
+        "target_half_extents_m": [tgt.dims["half_x"], tgt.dims["half_y"]],
+        "target_height_m": float(tgt.mesh.bounds[1, 2]),
+    }
+
+
+def _phrase(name: str) -> str:
+    """Words for a YCB object in a task description: '065-a_cups' → 'cup'."""
+    words = [w for w in short_name(name).split("_") if len(w) > 1]
+    return " ".join("cup" if w == "cups" else w for w in words)
+
+
+def pick_and_place(source: str, target: str) -> TaskSpec:
+    """Pick the YCB object `source` up and put it on (or into) the YCB object `target`."""
+    source, target = resolve_ycb(source), resolve_ycb(target)
+    if source == target:
+        raise ValueError(f"source and target are both {source}: pick two different YCB objects")
+    on = "in" if any(w in _CONTAINERS for w in short_name(target).split("_")) else "on"
+    return TaskSpec(
+        f"place-{short_name(source)}-on-{short_name(target)}",
+        f"put the {_phrase(source)} {on} the {_phrase(target)}",
+        source,
+        target,
+        _place_layout,
+        _place_motion,
+        _place_grasp,
+        _place_constraints,
+    )
+
+
 TASKS: dict[str, TaskSpec] = {
     "mug-on-coaster": TaskSpec(
         "mug-on-coaster",
@@ -381,6 +511,32 @@ def plan_demo(
     return DemoMotion(times, layout.X_TabT, X_TS, X_TH, visible, grasp_frame, release_frame, segments)
 
 
+def task_spec(name: str) -> TaskSpec:
+    """A task by name: one of TASKS, or a YCB pick and place given as `ycb:SOURCE,TARGET` (YCB names,
+    short names or numbers: `ycb:005_tomato_soup_can,024_bowl`) or by its name `place-SOURCE-on-TARGET`."""
+    if name in TASKS:
+        return TASKS[name]
+    named = re.fullmatch(r"place-([^-]+)-on-([^-]+)", name)
+    if name.startswith(YCB_TASK_PREFIX):
+        pair = [p.strip() for p in name[len(YCB_TASK_PREFIX) :].split(",")]
+    elif named:
+        pair = [named.group(1), named.group(2)]
+    else:
+        raise ValueError(
+            f"unknown task {name!r} (tasks: {', '.join(TASKS)}, or {YCB_TASK_PREFIX}SOURCE,TARGET with two "
+            "YCB objects, e.g. ycb:005_tomato_soup_can,024_bowl)"
+        )
+    if len(pair) != 2 or not all(pair):
+        raise ValueError(
+            f"expected {YCB_TASK_PREFIX}SOURCE,TARGET (e.g. ycb:tomato_soup_can,bowl), not {name!r}"
+        )
+    return pick_and_place(*pair)
+
+
+def _object(name: str) -> ObjectModel:
+    return OBJECTS[name]() if name in OBJECTS else load_ycb(name)
+
+
 def task_objects(task: TaskSpec) -> tuple[ObjectModel, ObjectModel]:
-    """The source and target models of a task."""
-    return OBJECTS[task.source](), OBJECTS[task.target]()
+    """The source and target models of a task (procedural objects or YCB objects)."""
+    return _object(task.source), _object(task.target)
