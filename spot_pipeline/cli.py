@@ -270,9 +270,28 @@ def _size(text: str, option: str) -> tuple[int, int]:
     return w, h
 
 
+def _synth_task(task: str, objects: str) -> tuple[str, str]:
+    """The synth task's name and the manifest's object mode; `ycb --objects S,T` is the task ycb:S,T."""
+    from spot_pipeline.synth.tasks import YCB_TASK_PREFIX, task_spec
+
+    if task == "ycb":
+        if "," not in objects:
+            raise InputError(None, "synth ycb: needs --objects SOURCE,TARGET (e.g. tomato_soup_can,bowl)")
+        task, objects = YCB_TASK_PREFIX + objects, "scan"
+    try:
+        task_spec(task)
+    except ValueError as exc:
+        raise InputError(None, f"synth {task}: {exc}") from None
+    return task, objects
+
+
 @app.command()
 def synth(
-    task: str = typer.Argument(..., help="mug-on-coaster, plant-in-vase, pour-water or plate-into-oven."),
+    task: str = typer.Argument(
+        ...,
+        help="mug-on-coaster, plant-in-vase, pour-water, plate-into-oven, or ycb (with --objects "
+        "SOURCE,TARGET) or ycb:SOURCE,TARGET: pick one YCB object up and put it on another.",
+    ),
     out: Path = typer.Option(..., "--out", help="Folder to write (created)."),
     demos: int = typer.Option(3, "--demos", min=0, help="Number of demonstrations."),
     seed: int = typer.Option(0, "--seed", help="Random seed; the output is deterministic for it."),
@@ -284,7 +303,10 @@ def synth(
     scan_frames: int = typer.Option(150, "--scan-frames", min=10, help="Frames per object scan."),
     static_camera: bool = typer.Option(False, "--static-camera", help="A phone on a tripod."),
     objects: str = typer.Option(
-        "scan", "--objects", help="Manifest objects as 'scan' captures or 'mesh' files."
+        "scan",
+        "--objects",
+        help="Manifest objects as 'scan' captures or 'mesh' files; for the task ycb: SOURCE,TARGET, two YCB "
+        "objects (e.g. 005_tomato_soup_can,024_bowl), given as scans.",
     ),
     drift_mm: float = typer.Option(4.0, "--drift-mm", help="Odometry drift reached by the end of a capture."),
     drift_deg: float = typer.Option(0.25, "--drift-deg", help="Rotational odometry drift by the end."),
@@ -295,17 +317,32 @@ def synth(
         None, "--look-away", help="SHARE,FRAMES: the phone turns away from the scene at that share of a demo."
     ),
     rrd: bool = typer.Option(False, "--rrd", help="Also log the scene to OUT/synth.rrd."),
+    realism: str = typer.Option(
+        "phone",
+        "--realism",
+        help="phone: exposure and white-balance drift, highlights, textures, motion blur, rolling shutter, "
+        "the apps' bitrates, LiDAR edge smoothing and dropouts, distractors, a wrapping hand. "
+        "none: the easy case.",
+    ),
+    distractors: int | None = typer.Option(
+        None,
+        "--distractors",
+        min=0,
+        help="Objects on the table the task does not use (default: 1-2 with phone).",
+    ),
 ) -> None:
     """Write synthetic iPhone demonstrations with ground truth, ready for `spot-pipeline run`."""
-    from spot_pipeline.synth.generate import FORMATS, SynthConfig, generate
-    from spot_pipeline.synth.tasks import TASKS
+    from spot_pipeline.synth.generate import FORMATS, REALISM, SynthConfig, generate
 
-    if task not in TASKS:
-        raise InputError(None, f"synth {task}: unknown task (tasks: {', '.join(TASKS)})")
+    if task == "clutter":
+        return _synth_clutter(out, seed, fmt, rgb_size, depth_size, fps, duration, realism)
+    task, objects = _synth_task(task, objects)
     if fmt not in FORMATS:
         raise InputError(None, f"--format {fmt}: expected one of {', '.join(FORMATS)}")
     if objects not in ("scan", "mesh"):
         raise InputError(None, f"--objects {objects}: expected scan or mesh")
+    if realism not in REALISM:
+        raise InputError(None, f"--realism {realism}: expected one of {', '.join(REALISM)}")
     config = SynthConfig(
         task=task,
         demos=demos,
@@ -323,6 +360,8 @@ def synth(
         drift_deg=drift_deg,
         slip=_numbers(slip, "--slip", 3),
         look_away=_numbers(look_away, "--look-away", 2),
+        realism=realism,
+        distractors=distractors,
     )
     if config.look_away is not None:
         config.look_away = (config.look_away[0], int(config.look_away[1]))
@@ -343,6 +382,29 @@ def _numbers(text: str | None, option: str, count: int) -> tuple[float, ...] | N
     return values
 
 
+def _synth_clutter(
+    out: Path, seed: int, fmt: str, rgb_size: str, depth_size: str, fps: float, duration, realism: str
+) -> None:
+    """`synth clutter`: one capture of a settled cluttered table, with box prompts in the manifest."""
+    from spot_pipeline.synth.clutter import ClutterConfig, generate_clutter
+
+    try:
+        config = ClutterConfig(
+            seed=seed,
+            fmt=fmt,
+            rgb_size=_size(rgb_size, "--rgb-size"),
+            depth_size=_size(depth_size, "--depth-size"),
+            fps=fps,
+            realism=realism,
+            **({} if duration is None else {"duration": duration}),
+        )
+    except ValueError as exc:
+        raise InputError(None, f"synth clutter: {exc}") from None
+    summary = generate_clutter(config, out)
+    tags = ", ".join(f"{name} {tag}" for name, tag in summary["objects"].items())
+    console.print(f"wrote {summary['capture']} to {out} ({tags}); run: spot-pipeline run {out}")
+
+
 BENCHMARKS = (
     "cache",
     "synth",
@@ -361,10 +423,24 @@ BENCHMARKS = (
 def bench(
     name: str = typer.Argument("cache", help=f"Which benchmark: {', '.join(BENCHMARKS)}."),
     out: Path | None = typer.Option(None, "--out", help="Also write the JSON result here."),
+    realism: str = typer.Option("phone", "--realism", help="track, export: synthetic images: phone or none."),
+    meshes: str = typer.Option(
+        "scan", "--meshes", help="track, export: objects reconstructed from scans (scan) or the true meshes."
+    ),
+    easy: bool = typer.Option(
+        True, "--easy/--no-easy", help="track: also run the easy case (none/exact) beside, for comparison."
+    ),
+    methods: str | None = typer.Option(None, "--methods", help="track: comma-separated tracking methods."),
+    tasks: str | None = typer.Option(None, "--tasks", help="track, export: comma-separated tasks."),
+    demos: int = typer.Option(3, "--demos", min=1, help="track, export: demos per task."),
 ) -> None:
     """Run a benchmark and print its JSON result."""
     if name not in BENCHMARKS:
         raise InputError(None, f"bench {name}: unknown benchmark (known: {', '.join(BENCHMARKS)})")
+    if realism not in ("phone", "none"):
+        raise InputError(None, f"--realism {realism}: expected phone or none")
+    if meshes not in ("scan", "exact"):
+        raise InputError(None, f"--meshes {meshes}: expected scan or exact")
     if name == "cache":
         from spot_pipeline.bench.cache import bench_cache
 
@@ -386,15 +462,24 @@ def bench(
 
         result = bench_segment()
     elif name == "track":
-        from spot_pipeline.bench.track import bench_track, table
+        from spot_pipeline.bench.track import EASY, METHODS, TASK_SET, bench_track, table
 
-        result = bench_track()
+        settings = ((realism, meshes),) + ((EASY,) if easy and (realism, meshes) != EASY else ())
+        chosen = tuple(methods.split(",")) if methods else METHODS
+        unknown = [m for m in chosen if m not in METHODS]
+        if unknown:
+            raise InputError(
+                None, f"--methods {methods}: unknown {', '.join(unknown)} (known: {', '.join(METHODS)})"
+            )
+        task_list = tuple(tasks.split(",")) if tasks else TASK_SET
+        result = bench_track(demos, methods=chosen, tasks=task_list, settings=settings)
         Console(stderr=True).print(table(result))
     elif name == "export":
         from spot_pipeline.bench.export import bench_export
         from spot_pipeline.bench.export import table as export_table
 
-        result = bench_export()
+        export_tasks = {"tasks": tuple(tasks.split(","))} if tasks else {}
+        result = bench_export(demos, realism=realism, meshes=meshes, **export_tasks)
         Console(stderr=True).print(export_table(result))
     elif name == "predict":
         from spot_pipeline.bench.predict import bench_predict

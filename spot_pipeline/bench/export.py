@@ -15,6 +15,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline import runner
+from spot_pipeline.bench.meshes import true_frames
 from spot_pipeline.bench.track import MIN_VISIBLE, synth_config, visibility
 from spot_pipeline.geometry import invert
 from spot_pipeline.metrics import add_s, auc
@@ -28,18 +29,33 @@ from spot_pipeline.trajectory.canonical import average_pose, tilt
 POUR_ZONE = ("tilt", "pour", "untilt")  # pour-water segments where the kettle may lean
 
 
-def bench_export(demos_per_task: int = 3, seed: int = 0, timed_demos: int = 8, tasks=tuple(TASKS)) -> dict:
+def bench_export(
+    demos_per_task: int = 3,
+    seed: int = 0,
+    timed_demos: int = 8,
+    tasks=tuple(TASKS),
+    realism: str = "phone",
+    meshes: str = "scan",
+) -> dict:
     """Accuracy of the exported trajectories per task, and the wall time of a cold `run`."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for task in tasks:
             folder = Path(tmp) / task
-            generate(synth_config(task, demos_per_task, seed), folder)
+            generate(synth_config(task, demos_per_task, seed, realism, meshes), folder)
             plan = runner.make_plan(folder, overrides={"export": {"format": "lerobot"}})
             _run(plan)
-            rows += [score_episode(folder, plan, capture, task) for capture in _captures(plan)]
+            frames = true_frames(folder, plan)
+            rows += [score_episode(folder, plan, capture, task, frames) for capture in _captures(plan)]
         timing = time_cold_run(Path(tmp) / "timed", timed_demos, seed) if timed_demos else None
-    return {"benchmark": "export", "summary": summarise(rows), "timing": timing, "rows": rows}
+    return {
+        "benchmark": "export",
+        "realism": realism,
+        "meshes": meshes,
+        "summary": summarise(rows),
+        "timing": timing,
+        "rows": rows,
+    }
 
 
 def _run(plan) -> list:
@@ -54,14 +70,20 @@ def _captures(plan) -> list[str]:
     return sorted(n.subject for n in plan.nodes if n.stage.name == "keyframe")
 
 
-def score_episode(folder: Path, plan, capture: str, task: str) -> dict:
-    """One episode against the truth: ADD-S of X_TS, grasp/release frames, tilt and keyframes."""
+def score_episode(folder: Path, plan, capture: str, task: str, frames: dict[str, np.ndarray]) -> dict:
+    """One episode against the truth: ADD-S of X_TS, grasp/release frames, tilt and keyframes.
+
+    `frames`: per object, the true frame in the frame of the mesh the pipeline used (`true_frames`).
+    """
     entry = plan.cache.entry_dir("keyframe", plan.node("keyframe", capture).key) / "out"
     columns = {k: np.asarray(v) for k, v in pq.read_table(entry / "trajectory.parquet").to_pydict().items()}
     report = json.loads((entry / "keyframes.json").read_text())
     info = json.loads((folder / "gt" / capture / "info.json").read_text())
     truth = np.load(folder / "gt" / capture / "poses.npz")
     X_TS, X_WT = poses_from_columns(columns), poses_from_columns(columns, "target_w")
+    X_MO_source, X_MO_target = frames[info["objects"]["source"]], frames[info["objects"]["target"]]
+    X_TS = invert(X_MO_target) @ X_TS @ X_MO_source  # in the true objects' frames
+    X_WT = X_WT @ X_MO_target
     X_TS_raw_truth = truth["X_TS"]
     name = info["objects"]["source"]
     source = TrackedObject(name, trimesh.load(folder / "gt" / "meshes" / f"{name}.ply", force="mesh"))

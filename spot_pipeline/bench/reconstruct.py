@@ -14,7 +14,8 @@ import numpy as np
 import trimesh
 
 from spot_pipeline import runner
-from spot_pipeline.metrics import chamfer, rigid_fit
+from spot_pipeline.bench.meshes import scan_frame
+from spot_pipeline.metrics import chamfer
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.tasks import TASKS
 
@@ -72,12 +73,7 @@ def _compare(folder: Path, name: str, entry: Path) -> dict:
     info = json.loads((entry / "out" / "object.json").read_text())
     mesh = trimesh.load(entry / "out" / "mesh.ply")
     truth = trimesh.load(folder / "gt" / "meshes" / f"{name}.ply")
-    gt = np.load(folder / "gt" / f"{name}_scan" / "poses.npz")
-    X_trueW = np.eye(4)
-    if info.get("estimated_poses"):  # SfM's own world: mapped by the fit of the camera centres
-        estimated = np.load(entry / "out" / "refined_X_WC.npy")[:, :3, 3]
-        X_trueW, _ = rigid_fit(estimated, gt["X_WC"][:, :3, 3])
-    mesh.apply_transform(np.linalg.inv(gt["X_WO_object"][0]) @ X_trueW @ np.array(info["X_WO"]))
+    mesh.apply_transform(scan_frame(folder, name, entry / "out"))
     distance, accuracy, completeness = (1000 * v for v in chamfer(mesh, truth))
     size = float(truth.extents.max())
     return {

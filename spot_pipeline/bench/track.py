@@ -1,4 +1,9 @@
-"""Track benchmark: every method on synthetic demos of the four tasks, scored against the true poses."""
+"""Track benchmark: every method on synthetic demos of the four tasks and YCB pick-and-place pairs,
+scored against the true poses.
+
+The headline setting is what users meet: phone-realism images and meshes reconstructed from the
+synthetic scans. The easy case (no realism, the exact meshes) runs beside it for comparison.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ import numpy as np
 import trimesh
 
 from spot_pipeline import runner
+from spot_pipeline.bench.meshes import true_frames
 from spot_pipeline.geometry import rotation_distance
 from spot_pipeline.manifest import load_manifest
 from spot_pipeline.metrics import add, add_s, auc
@@ -21,40 +27,74 @@ from spot_pipeline.tracking.tracks import read_tracks
 
 INSTANCE = {"source": 2, "target": 3}
 METHODS = ("render-compare", "icp", "point-tracking")
+YCB_PAIRS = ("ycb:025_mug,029_plate", "ycb:010_potted_meat_can,024_bowl")
+TASK_SET = (*TASKS, *YCB_PAIRS)
+HEADLINE = ("phone", "scan")  # (realism, meshes)
+EASY = ("none", "exact")
 MIN_VISIBLE = 0.1  # frames where less of the object is seen are not scored (BOP's convention)
 RIGHT_M = 0.01  # a track counts as right again once ADD-S stays below this (and 10% of the diameter)
 
 
-def synth_config(task: str, demos: int, seed: int, **extra) -> SynthConfig:
-    """The benchmark's demos: handheld phone, hand and sensor noise on, meshes given, natural pace."""
-    return SynthConfig(task, demos=demos, seed=seed, objects="mesh", rgb_size=(512, 384), **extra)
+def synth_config(
+    task: str, demos: int, seed: int, realism: str = "phone", meshes: str = "scan", **extra
+) -> SynthConfig:
+    """The benchmark's demos: handheld phone, hand and sensor noise on, natural pace; `meshes` "scan"
+    reconstructs the objects from synthetic scans, "exact" gives the true meshes."""
+    objects = {"scan": "scan", "exact": "mesh"}[meshes]
+    return SynthConfig(
+        task, demos=demos, seed=seed, objects=objects, rgb_size=(512, 384), realism=realism, **extra
+    )
 
 
-def bench_track(demos_per_task: int = 3, seed: int = 0, methods=METHODS, tasks=tuple(TASKS)) -> dict:
-    """Accuracy (ADD and ADD-S AUC, rotation and translation error), losses, registration and speed."""
+def bench_track(
+    demos_per_task: int = 3,
+    seed: int = 0,
+    methods=METHODS,
+    tasks=TASK_SET,
+    settings: tuple[tuple[str, str], ...] = (HEADLINE, EASY),
+) -> dict:
+    """Accuracy (ADD and ADD-S AUC, rotation and translation error), losses, registration and speed,
+    per (realism, meshes) setting."""
     rows, recovery = [], []
-    with tempfile.TemporaryDirectory() as tmp:
-        for task in tasks:
-            folder = Path(tmp) / task
-            generate(synth_config(task, demos_per_task, seed), folder)
-            rows += score_folder(folder, task, methods)
-        for case, extra in (("slip", {"slip": (0.45, 15.0, 0.02)}), ("look-away", {"look_away": (0.3, 10)})):
-            folder = Path(tmp) / case
-            generate(synth_config("mug-on-coaster", 1, seed + 1, **extra), folder)
-            for row in score_folder(folder, "mug-on-coaster", methods, keep_errors=True):
-                if row["role"] == "source":
-                    recovery.append({"case": case, **_recovery(row, case)})
-    return {"benchmark": "track", "summary": summarise(rows), "recovery": recovery, "rows": rows}
+    for realism, meshes in settings:
+        setting = {"realism": realism, "meshes": meshes}
+        with tempfile.TemporaryDirectory() as tmp:
+            for task in tasks:
+                folder = Path(tmp) / task.replace(":", "_").replace(",", "_")
+                generate(synth_config(task, demos_per_task, seed, realism, meshes), folder)
+                rows += [{**setting, **r} for r in score_folder(folder, task, methods)]
+            for case, extra in (
+                ("slip", {"slip": (0.45, 15.0, 0.02)}),
+                ("look-away", {"look_away": (0.3, 10)}),
+            ):
+                folder = Path(tmp) / case
+                generate(synth_config("mug-on-coaster", 1, seed + 1, realism, meshes, **extra), folder)
+                for row in score_folder(folder, "mug-on-coaster", methods, keep_errors=True):
+                    if row["role"] == "source":
+                        recovery.append({**setting, "case": case, **_recovery(row, case)})
+    return {
+        "benchmark": "track",
+        "settings": [list(s) for s in settings],
+        "summary": summarise(rows),
+        "recovery": recovery,
+        "rows": rows,
+    }
 
 
 def summarise(rows: list[dict]) -> list[dict]:
-    """One line per task × method × role, averaged over demos."""
+    """One line per setting × task × method × role, averaged over demos."""
     out = []
     keys = sorted(
-        {(r["task"], r["method"], r["role"]) for r in rows}, key=lambda k: (k[0], METHODS.index(k[1]), k[2])
+        {(r["realism"], r["meshes"], r["task"], r["method"], r["role"]) for r in rows},
+        key=lambda k: (k[0] != HEADLINE[0], k[1] != HEADLINE[1], k[2], METHODS.index(k[3]), k[4]),
     )
-    for task, method, role in keys:
-        group = [r for r in rows if (r["task"], r["method"], r["role"]) == (task, method, role)]
+    for realism, meshes, task, method, role in keys:
+        group = [
+            r
+            for r in rows
+            if (r["realism"], r["meshes"], r["task"], r["method"], r["role"])
+            == (realism, meshes, task, method, role)
+        ]
         mean = {
             k: round(float(np.mean([r[k] for r in group])), 3)
             for k in group[0]
@@ -62,6 +102,8 @@ def summarise(rows: list[dict]) -> list[dict]:
         }
         out.append(
             {
+                "realism": realism,
+                "meshes": meshes,
                 "task": task,
                 "method": method,
                 "role": role,
@@ -81,10 +123,11 @@ def score_folder(folder: Path, task: str, methods=METHODS, keep_errors: bool = F
         errors = {o.subject: str(o.error) for o in runner.run_plan(plan) if o.error is not None}
         if errors:
             raise RuntimeError(f"track benchmark: {errors}")
+        frames = true_frames(folder, plan)
         for node in plan.nodes:
             if node.stage.name == "track":
                 entry = plan.cache.entry_dir("track", node.key) / "out"
-                rows += _score_capture(folder, node.subject, entry, task, method, keep_errors)
+                rows += _score_capture(folder, node.subject, entry, task, method, keep_errors, frames)
     return rows
 
 
@@ -101,7 +144,13 @@ def visibility(
 
 
 def _score_capture(
-    folder: Path, capture: str, entry: Path, task: str, method: str, keep_errors: bool
+    folder: Path,
+    capture: str,
+    entry: Path,
+    task: str,
+    method: str,
+    keep_errors: bool,
+    frames: dict[str, np.ndarray],
 ) -> list[dict]:
     info = json.loads((folder / "gt" / capture / "info.json").read_text())
     truth = np.load(folder / "gt" / capture / "poses.npz")
@@ -112,7 +161,7 @@ def _score_capture(
     rows = []
     for role, name in info["objects"].items():
         obj = TrackedObject(name, trimesh.load(folder / "gt" / "meshes" / f"{name}.ply", force="mesh"))
-        X_est, status = tracks[role].X_CO, tracks[role].status
+        X_est, status = tracks[role].X_CO @ frames[name], tracks[role].status
         X_true = truth[f"X_CO_{role}"]
         seen = visibility(folder, capture, obj, role, X_true, np.repeat(K[None], len(X_true), 0))
         scored = seen >= MIN_VISIBLE
@@ -176,18 +225,30 @@ def _recovery(row: dict, case: str) -> dict:
 
 
 def table(result: dict) -> str:
-    """The summary as a Markdown table."""
+    """The summary as a Markdown table: each setting's figures side by side, the headline first."""
+    settings = [tuple(s) for s in result.get("settings", [HEADLINE])]
+    keyed = {(r["realism"], r["meshes"], r["task"], r["method"], r["role"]): r for r in result["summary"]}
+    names = [f"{realism}/{meshes}" for realism, meshes in settings]
+    head = " | ".join(f"{n} ADD | {n} ADD-S | {n} fps" for n in names)
     lines = [
-        "| task | method | object | ADD AUC | ADD-S AUC | ADD(-S) AUC | rot ° | trans mm | lost | reg ok "
-        "| reg s | fps |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"| task | method | object | {head} | rot ° | trans mm | lost | reg ok | reg s |",
+        "|---|---|---|" + "---|" * (3 * len(settings) + 5),
     ]
-    for r in result["summary"]:
+    rows = sorted({k[2:] for k in keyed}, key=lambda k: (k[0], METHODS.index(k[1]), k[2]))
+    for task, method, role in rows:
+        cells = []
+        for s in settings:
+            r = keyed.get((*s, task, method, role))
+            cells += (
+                ["–"] * 3
+                if r is None
+                else [f"{r['add_auc']:.1f}", f"{r['adds_auc']:.1f}", f"{r['tracking_fps']:.0f}"]
+            )
+        first = next(keyed[(*s, task, method, role)] for s in settings if (*s, task, method, role) in keyed)
         lines.append(
-            f"| {r['task']} | {r['method']} | {r['object']} | {r['add_auc']:.1f} | {r['adds_auc']:.1f} | "
-            f"{r['add_or_adds_auc']:.1f} | "
-            f"{r['rotation_error_deg']:.2f} | {r['translation_error_mm']:.1f} | "
-            f"{100 * r['lost_rate']:.1f}% | "
-            f"{100 * r['registration_success']:.0f}% | {r['registration_s']:.2f} | {r['tracking_fps']:.0f} |"
+            f"| {task} | {method} | {first['object']} | {' | '.join(cells)} | "
+            f"{first['rotation_error_deg']:.2f} | {first['translation_error_mm']:.1f} | "
+            f"{100 * first['lost_rate']:.1f}% | {100 * first['registration_success']:.0f}% | "
+            f"{first['registration_s']:.2f} |"
         )
     return "\n".join(lines)

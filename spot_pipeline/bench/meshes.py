@@ -1,0 +1,68 @@
+"""Where a reconstructed mesh's frame lies on the true object, for scoring scanned meshes against the truth.
+
+A mesh reconstructed from a scan has its own frame (its bounding-box centre on the table plane);
+the generator's truth is in the true mesh's frame. The benchmarks express the pipeline's poses in
+the true frame: X_CO_true = X_CO_mesh · X_MO, with X_MO the true frame in the mesh's frame.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from spot_pipeline.geometry import invert
+from spot_pipeline.metrics import rigid_fit
+
+ICP_SAMPLES = 6000
+ICP_DISTANCE_M = 0.01
+
+
+def scan_frame(folder: Path, name: str, entry_out: Path) -> np.ndarray:
+    """X_OM: the reconstructed mesh's frame in the true object frame, from the scan's true poses."""
+    info = json.loads((entry_out / "object.json").read_text())
+    gt = np.load(folder / "gt" / f"{name}_scan" / "poses.npz")
+    X_trueW = np.eye(4)
+    if info.get("estimated_poses"):  # SfM's own world: mapped by the fit of the camera centres
+        estimated = np.load(entry_out / "refined_X_WC.npy")[:, :3, 3]
+        X_trueW, _ = rigid_fit(estimated, gt["X_WC"][:, :3, 3])
+    return invert(gt["X_WO_object"][0]) @ X_trueW @ np.array(info["X_WO"])
+
+
+def _cloud(mesh: trimesh.Trimesh, seed: int) -> o3d.geometry.PointCloud:
+    points, faces = trimesh.sample.sample_surface(mesh, ICP_SAMPLES, seed=seed)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.normals = o3d.utility.Vector3dVector(mesh.face_normals[faces])
+    return cloud
+
+
+def fitted_frame(mesh: trimesh.Trimesh, truth: trimesh.Trimesh, X_OM: np.ndarray) -> np.ndarray:
+    """X_OM refined by point-to-plane ICP of the reconstructed surface onto the true one."""
+    result = o3d.pipelines.registration.registration_icp(
+        _cloud(mesh, 1),
+        _cloud(truth, 2),
+        ICP_DISTANCE_M,
+        X_OM,
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+    )
+    return np.asarray(result.transformation) if result.fitness > 0.3 else X_OM
+
+
+def true_frames(folder: Path, plan) -> dict[str, np.ndarray]:
+    """Per object name, X_MO: the true object frame in the frame of the mesh the pipeline used."""
+    out = {}
+    for node in plan.nodes:
+        if node.stage.name != "reconstruct":
+            continue
+        entry = plan.cache.entry_dir("reconstruct", node.key) / "out"
+        info = json.loads((entry / "object.json").read_text())
+        if info.get("source") != "scan":
+            out[node.subject] = np.eye(4)  # a given mesh keeps the file's frame: the truth's
+            continue
+        mesh = trimesh.load(entry / "mesh.ply", force="mesh")
+        truth = trimesh.load(folder / "gt" / "meshes" / f"{node.subject}.ply", force="mesh")
+        out[node.subject] = invert(fitted_frame(mesh, truth, scan_frame(folder, node.subject, entry)))
+    return out
