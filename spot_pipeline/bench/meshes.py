@@ -15,7 +15,7 @@ import open3d as o3d
 import trimesh
 
 from spot_pipeline.geometry import invert
-from spot_pipeline.metrics import rigid_fit
+from spot_pipeline.metrics import chamfer, rigid_fit
 
 ICP_SAMPLES = 6000
 ICP_DISTANCE_M = 0.01
@@ -66,3 +66,31 @@ def true_frames(folder: Path, plan) -> dict[str, np.ndarray]:
         truth = trimesh.load(folder / "gt" / "meshes" / f"{node.subject}.ply", force="mesh")
         out[node.subject] = invert(fitted_frame(mesh, truth, scan_frame(folder, node.subject, entry)))
     return out
+
+
+def reconstruction_rows(folder: Path, plan) -> list[dict]:
+    """Per scanned object: Chamfer distance (mm) of its reconstruction to the true mesh, placed by the
+    scan's true poses (no fitting), and the extent error as a share of its size."""
+    rows = []
+    for node in plan.nodes:
+        if node.stage.name != "reconstruct":
+            continue
+        entry = plan.cache.entry_dir("reconstruct", node.key) / "out"
+        if json.loads((entry / "object.json").read_text()).get("source") != "scan":
+            continue
+        mesh = trimesh.load(entry / "mesh.ply", force="mesh")
+        truth = trimesh.load(folder / "gt" / "meshes" / f"{node.subject}.ply", force="mesh")
+        mesh.apply_transform(scan_frame(folder, node.subject, entry))
+        distance, accuracy, completeness = (1000 * v for v in chamfer(mesh, truth))
+        size = float(truth.extents.max())
+        rows.append(
+            {
+                "object": node.subject,
+                "chamfer_mm": round(distance, 2),
+                "accuracy_mm": round(accuracy, 2),
+                "completeness_mm": round(completeness, 2),
+                "extent_error_of_size": round(float(np.abs(mesh.extents - truth.extents).max() / size), 4),
+                "watertight": bool(mesh.is_watertight),
+            }
+        )
+    return rows

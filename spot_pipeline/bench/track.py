@@ -16,7 +16,7 @@ import numpy as np
 import trimesh
 
 from spot_pipeline import runner
-from spot_pipeline.bench.meshes import true_frames
+from spot_pipeline.bench.meshes import reconstruction_rows, true_frames
 from spot_pipeline.geometry import rotation_distance
 from spot_pipeline.manifest import load_manifest
 from spot_pipeline.metrics import add, add_s, auc
@@ -55,7 +55,7 @@ def bench_track(
 ) -> dict:
     """Accuracy (ADD and ADD-S AUC, rotation and translation error), losses, registration and speed,
     per (realism, meshes) setting."""
-    rows, recovery = [], []
+    rows, recovery, reconstructions = [], [], []
     for realism, meshes in settings:
         setting = {"realism": realism, "meshes": meshes}
         with tempfile.TemporaryDirectory() as tmp:
@@ -63,6 +63,11 @@ def bench_track(
                 folder = Path(tmp) / task.replace(":", "_").replace(",", "_")
                 generate(synth_config(task, demos_per_task, seed, realism, meshes), folder)
                 rows += [{**setting, **r} for r in score_folder(folder, task, methods)]
+                if meshes == "scan":
+                    plan = runner.make_plan(folder, until="reconstruct")
+                    reconstructions += [
+                        {**setting, "task": task, **r} for r in reconstruction_rows(folder, plan)
+                    ]
             for case, extra in (
                 ("slip", {"slip": (0.45, 15.0, 0.02)}),
                 ("look-away", {"look_away": (0.3, 10)}),
@@ -77,6 +82,7 @@ def bench_track(
         "settings": [list(s) for s in settings],
         "summary": summarise(rows),
         "recovery": recovery,
+        "reconstructions": reconstructions,
         "rows": rows,
     }
 
@@ -251,4 +257,15 @@ def table(result: dict) -> str:
             f"{100 * first['lost_rate']:.1f}% | {100 * first['registration_success']:.0f}% | "
             f"{first['registration_s']:.2f} |"
         )
+    if result.get("reconstructions"):
+        lines += [
+            "",
+            "| task | object | Chamfer mm | accuracy mm | completeness mm | extent error | watertight |",
+        ]
+        lines.append("|---|---|---|---|---|---|---|")
+        for r in result["reconstructions"]:
+            lines.append(
+                f"| {r['task']} | {r['object']} | {r['chamfer_mm']:.2f} | {r['accuracy_mm']:.2f} | "
+                f"{r['completeness_mm']:.2f} | {100 * r['extent_error_of_size']:.1f}% | {r['watertight']} |"
+            )
     return "\n".join(lines)
