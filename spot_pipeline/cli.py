@@ -496,6 +496,9 @@ def bench(
 
         result = bench_train()
         Console(stderr=True).print(train_table(result))
+    from spot_pipeline.bench.provenance import provenance
+
+    result["provenance"] = provenance()
     text = json.dumps(result, indent=2)
     if out is not None:
         out.write_text(text + "\n")

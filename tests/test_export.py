@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 
 from spot_pipeline import runner
 from spot_pipeline.bench.export import score_episode
+from spot_pipeline.bench.meshes import true_frames
 from spot_pipeline.cli import app
 from spot_pipeline.dataset.native import EPISODE_COLUMNS, FRAME_COLUMNS
 from spot_pipeline.errors import InputError
@@ -42,7 +43,7 @@ def exported(tmp_path_factory) -> tuple[Path, runner.Plan]:
 def test_exported_trajectories_match_the_truth(exported):
     folder, plan = exported
     for capture in ("demo_000", "demo_001"):
-        score = score_episode(folder, plan, capture, "pour-water")
+        score = score_episode(folder, plan, capture, "pour-water", true_frames(folder, plan))
         assert score["adds_auc"] >= 90.0, score
         assert abs(score["grasp_error_frames"]) <= 3 and abs(score["release_error_frames"]) <= 3, score
         assert score["tilt_error_max_deg"] <= 3.0, score  # level outside the pour zone, as the truth

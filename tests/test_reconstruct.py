@@ -23,10 +23,15 @@ def _scan_folder(folder: Path, **overrides) -> Path:
     return folder
 
 
-@pytest.fixture(scope="module")
-def scan_folder(tmp_path_factory) -> Path:
-    """Scans with the default odometry drift (4 mm / 0.25°)."""
-    return _scan_folder(tmp_path_factory.mktemp("scans"))
+@pytest.fixture(scope="module", params=["none", "phone"])
+def scan_folder(request, tmp_path_factory) -> Path:
+    """Scans with the default odometry drift (4 mm / 0.25°), in the easy case and through the phone."""
+    return _scan_folder(tmp_path_factory.mktemp(f"scans-{request.param}"), realism=request.param)
+
+
+# Extent error as a share of the object's size. The phone's LiDAR smooths depth edges outwards, and
+# the fused footprint grows by a few millimetres (the coaster: 4 mm of 110); the Chamfer bound holds.
+SIZE_ERROR = {"none": 0.02, "phone": 0.05}
 
 
 def _reconstruct(
@@ -67,11 +72,12 @@ def _errors(
 
 
 def test_scanned_meshes_match_ground_truth(scan_folder):
+    realism = json.loads((scan_folder / "gt" / "mug_scan" / "info.json").read_text())["realism"]
     for name, (mesh, info, _) in _reconstruct(scan_folder).items():
         assert mesh.is_watertight, name
         distance, size_error = _errors(scan_folder, name, mesh, info)
         assert distance < 0.003, (name, distance)
-        assert np.all(size_error < 0.02), (name, size_error)
+        assert np.all(size_error < SIZE_ERROR[realism]), (name, size_error)
         assert info["pose_refinement"]["object_mean_mm"] > 0
         assert (scan_folder / "spot-out" / "meshes" / f"{name}.ply").is_file()
 
@@ -86,7 +92,8 @@ def test_refinement_undoes_strong_odometry_drift(tmp_path):
 
 
 def test_scan_without_poses_is_reconstructed_by_structure_from_motion(tmp_path):
-    folder = _scan_folder(tmp_path / "sfm", fmt="folder", drift_m=0.0, drift_deg=0.0)
+    # The easy case: through the phone's blur and noise SfM registers fewer frames (42 of 60 here).
+    folder = _scan_folder(tmp_path / "sfm", fmt="folder", drift_m=0.0, drift_deg=0.0, realism="none")
     for poses in folder.glob("**/poses.txt"):
         poses.unlink()
     # Only the mug goes through SfM (the slow part); the coaster is given as its mesh.
@@ -151,3 +158,20 @@ def test_given_mesh_in_wrong_units_is_reported(tmp_path):
     outcome = next(o for o in runner.run_plan(plan) if o.subject == "mug")
     assert isinstance(outcome.error, InputError)
     assert "check its units" in str(outcome.error)
+
+
+def test_benchmarks_place_the_truth_in_a_reconstructed_mesh_frame(scan_folder):
+    from spot_pipeline.bench.meshes import true_frames
+
+    plan = runner.make_plan(scan_folder, until="reconstruct")
+    frames = true_frames(scan_folder, plan)
+    for name, (mesh, info, _) in _reconstruct(scan_folder).items():
+        truth = trimesh.load(scan_folder / "gt" / "meshes" / f"{name}.ply")
+        placed = mesh.copy()
+        placed.apply_transform(np.linalg.inv(frames[name]))  # mesh frame → true object frame
+        fitted = chamfer(placed, truth)[0]
+        from_scan, _ = _errors(scan_folder, name, mesh, info)
+        assert fitted <= from_scan + 2e-4, (name, fitted, from_scan)  # the fit only tightens it
+        assert fitted < 0.003, (name, fitted)
+        # The frame the mesh documents (its box centre on the table) is near the true base centre.
+        assert np.linalg.norm(frames[name][:3, 3]) < 0.03, (name, frames[name][:3, 3])

@@ -38,7 +38,9 @@ def bench_evaluate(
     workdir = Path(workdir)
     out = {"episodes": episodes, "extra_episodes": extra_episodes, "train_steps": steps, "tasks": {}}
     main_cells, extra_cells, main_s = [], [], 0.0
-    for data in build(workdir / "data", tasks=tasks):
+    # The simulator's bodies, grasps and perception use the true meshes, so the policy is trained on
+    # tracks of the true meshes too: a policy in a reconstructed mesh's frame would be scored in another.
+    for data in build(workdir / "data", tasks=tasks, meshes="exact"):
         rc = _model(data, "render-compare", workdir / "models" / f"{data.task}-rc", steps)
         pt = _model(data, "point-tracking", workdir / "models" / f"{data.task}-pt", steps)
         datasets = [data.datasets["render-compare"]]

@@ -55,14 +55,16 @@ def bench_track(
 ) -> dict:
     """Accuracy (ADD and ADD-S AUC, rotation and translation error), losses, registration and speed,
     per (realism, meshes) setting."""
-    rows, recovery, reconstructions = [], [], []
+    rows, recovery, reconstructions, failures = [], [], [], []
     for realism, meshes in settings:
         setting = {"realism": realism, "meshes": meshes}
         with tempfile.TemporaryDirectory() as tmp:
             for task in tasks:
                 folder = Path(tmp) / task.replace(":", "_").replace(",", "_")
                 generate(synth_config(task, demos_per_task, seed, realism, meshes), folder)
-                rows += [{**setting, **r} for r in score_folder(folder, task, methods)]
+                scored = [{**setting, **r} for r in score_folder(folder, task, methods)]
+                failures += [r for r in scored if "failed" in r]
+                rows += [r for r in scored if "failed" not in r]
                 if meshes == "scan":
                     plan = runner.make_plan(folder, until="reconstruct")
                     reconstructions += [
@@ -75,7 +77,9 @@ def bench_track(
                 folder = Path(tmp) / case
                 generate(synth_config("mug-on-coaster", 1, seed + 1, realism, meshes, **extra), folder)
                 for row in score_folder(folder, "mug-on-coaster", methods, keep_errors=True):
-                    if row["role"] == "source":
+                    if "failed" in row:
+                        failures.append({**setting, "case": case, **row})
+                    elif row["role"] == "source":
                         recovery.append({**setting, "case": case, **_recovery(row, case)})
     return {
         "benchmark": "track",
@@ -83,6 +87,7 @@ def bench_track(
         "summary": summarise(rows),
         "recovery": recovery,
         "reconstructions": reconstructions,
+        "failures": failures,
         "rows": rows,
     }
 
@@ -126,9 +131,12 @@ def score_folder(folder: Path, task: str, methods=METHODS, keep_errors: bool = F
     rows = []
     for method in methods:
         plan = runner.make_plan(folder, overrides={"track": {"method": method}}, until="track")
-        errors = {o.subject: str(o.error) for o in runner.run_plan(plan) if o.error is not None}
-        if errors:
-            raise RuntimeError(f"track benchmark: {errors}")
+        errors = {
+            f"{o.stage}/{o.subject}": str(o.error) for o in runner.run_plan(plan) if o.error is not None
+        }
+        if errors:  # a failure is a result: reported per task, the other tasks still run
+            rows.append({"task": task, "method": method, "failed": errors})
+            continue
         frames = true_frames(folder, plan)
         for node in plan.nodes:
             if node.stage.name == "track":
@@ -256,6 +264,10 @@ def table(result: dict) -> str:
             f"{first['rotation_error_deg']:.2f} | {first['translation_error_mm']:.1f} | "
             f"{100 * first['lost_rate']:.1f}% | {100 * first['registration_success']:.0f}% | "
             f"{first['registration_s']:.2f} |"
+        )
+    for f in result.get("failures", []):
+        lines.append(
+            f"\nfailed: {f['realism']}/{f['meshes']} {f.get('case', f['task'])} {f['method']}: {f['failed']}"
         )
     if result.get("reconstructions"):
         lines += [

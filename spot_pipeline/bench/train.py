@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from spot_pipeline import runner
+from spot_pipeline.bench.meshes import true_frames
 from spot_pipeline.bench.predict import predict_times_ms
 from spot_pipeline.bench.train_data import BenchData, build
-from spot_pipeline.geometry import rotation_distance
+from spot_pipeline.geometry import invert, rotation_distance
 from spot_pipeline.policy.data import Demo, Symmetry, read_dataset, read_symmetries
 from spot_pipeline.policy.policy import Policy
 from spot_pipeline.policy.train import TrainConfig, train
@@ -66,11 +68,14 @@ def tilt_ok(task: str, X_TS: np.ndarray) -> bool:
 
 
 def held_out_truth(data: BenchData, captures: list[str]) -> list[dict]:
-    """The held-out demos' true start and final X_TS (the demo's first and last moving frames)."""
+    """The held-out demos' true start and final X_TS (the demo's first and last moving frames), in the
+    frames of the meshes the pipeline used (a reconstructed mesh has its own), as the policy sees them."""
+    frames = true_frames(data.folder, runner.make_plan(data.folder, until="reconstruct"))
     out = []
     for capture in captures:
         info = json.loads((data.folder / "gt" / capture / "info.json").read_text())
-        X_TS = np.load(data.folder / "gt" / capture / "poses.npz")["X_TS"]
+        X_MO_source, X_MO_target = (frames[info["objects"][role]] for role in ("source", "target"))
+        X_TS = X_MO_target @ np.load(data.folder / "gt" / capture / "poses.npz")["X_TS"] @ invert(X_MO_source)
         start = min(v[0] for v in info["segments"].values())
         end = max(v[1] for v in info["segments"].values())
         out.append({"capture": capture, "start": X_TS[start], "final": X_TS[end]})

@@ -25,7 +25,14 @@ class BenchData:
 
 
 def build(
-    workdir: Path, demos: int = 12, seed: int = 0, fps: float = 15.0, tasks=tuple(TASKS), trackers=TRACKERS
+    workdir: Path,
+    demos: int = 12,
+    seed: int = 0,
+    fps: float = 15.0,
+    tasks=tuple(TASKS),
+    trackers=TRACKERS,
+    realism: str = "phone",
+    meshes: str = "scan",
 ) -> list[BenchData]:
     """Generate each task's demos (once: a folder that exists is reused, with its cache) and export
     one dataset per tracker."""
@@ -33,7 +40,7 @@ def build(
     for task in tasks:
         folder = Path(workdir) / task
         if not (folder / "spot.yaml").is_file():
-            generate(synth_config(task, demos, seed, fps=fps), folder)
+            generate(synth_config(task, demos, seed, realism, meshes, fps=fps), folder)
         datasets = {}
         for tracker in trackers:
             plan = runner.make_plan(folder, overrides={"track": {"method": tracker}}, until="export")
