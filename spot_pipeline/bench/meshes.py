@@ -55,7 +55,7 @@ def true_frames(folder: Path, plan) -> dict[str, np.ndarray]:
     """Per object name, X_MO: the true object frame in the frame of the mesh the pipeline used."""
     out = {}
     for node in plan.nodes:
-        if node.stage.name != "reconstruct":
+        if node.stage.name != "reconstruct" or not plan.cache.has("reconstruct", node.key):
             continue
         entry = plan.cache.entry_dir("reconstruct", node.key) / "out"
         info = json.loads((entry / "object.json").read_text())
@@ -73,7 +73,7 @@ def reconstruction_rows(folder: Path, plan) -> list[dict]:
     scan's true poses (no fitting), and the extent error as a share of its size."""
     rows = []
     for node in plan.nodes:
-        if node.stage.name != "reconstruct":
+        if node.stage.name != "reconstruct" or not plan.cache.has("reconstruct", node.key):
             continue
         entry = plan.cache.entry_dir("reconstruct", node.key) / "out"
         if json.loads((entry / "object.json").read_text()).get("source") != "scan":

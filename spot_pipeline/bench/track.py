@@ -134,12 +134,11 @@ def score_folder(folder: Path, task: str, methods=METHODS, keep_errors: bool = F
         errors = {
             f"{o.stage}/{o.subject}": str(o.error) for o in runner.run_plan(plan) if o.error is not None
         }
-        if errors:  # a failure is a result: reported per task, the other tasks still run
+        if errors:  # a failure is a result: reported, and the captures that were tracked still count
             rows.append({"task": task, "method": method, "failed": errors})
-            continue
         frames = true_frames(folder, plan)
         for node in plan.nodes:
-            if node.stage.name == "track":
+            if node.stage.name == "track" and plan.cache.has("track", node.key):
                 entry = plan.cache.entry_dir("track", node.key) / "out"
                 rows += _score_capture(folder, node.subject, entry, task, method, keep_errors, frames)
     return rows
@@ -245,7 +244,7 @@ def table(result: dict) -> str:
     names = [f"{realism}/{meshes}" for realism, meshes in settings]
     head = " | ".join(f"{n} ADD | {n} ADD-S | {n} fps" for n in names)
     lines = [
-        f"| task | method | object | {head} | rot ° | trans mm | lost | reg ok | reg s |",
+        f"| task | method | object | {head} | {names[0]}: rot ° | trans mm | lost | reg ok | reg s |",
         "|---|---|---|" + "---|" * (3 * len(settings) + 5),
     ]
     rows = sorted({k[2:] for k in keyed}, key=lambda k: (k[0], METHODS.index(k[1]), k[2]))
@@ -258,13 +257,22 @@ def table(result: dict) -> str:
                 if r is None
                 else [f"{r['add_auc']:.1f}", f"{r['adds_auc']:.1f}", f"{r['tracking_fps']:.0f}"]
             )
-        first = next(keyed[(*s, task, method, role)] for s in settings if (*s, task, method, role) in keyed)
-        lines.append(
-            f"| {task} | {method} | {first['object']} | {' | '.join(cells)} | "
-            f"{first['rotation_error_deg']:.2f} | {first['translation_error_mm']:.1f} | "
-            f"{100 * first['lost_rate']:.1f}% | {100 * first['registration_success']:.0f}% | "
-            f"{first['registration_s']:.2f} |"
+        name = next(
+            keyed[(*s, task, method, role)]["object"] for s in settings if (*s, task, method, role) in keyed
         )
+        first = keyed.get((*settings[0], task, method, role))
+        detail = (
+            ["–"] * 5
+            if first is None
+            else [
+                f"{first['rotation_error_deg']:.2f}",
+                f"{first['translation_error_mm']:.1f}",
+                f"{100 * first['lost_rate']:.1f}%",
+                f"{100 * first['registration_success']:.0f}%",
+                f"{first['registration_s']:.2f}",
+            ]
+        )
+        lines.append(f"| {task} | {method} | {name} | {' | '.join(cells)} | {' | '.join(detail)} |")
     for f in result.get("failures", []):
         lines.append(
             f"\nfailed: {f['realism']}/{f['meshes']} {f.get('case', f['task'])} {f['method']}: {f['failed']}"
