@@ -163,9 +163,9 @@ def test_given_mesh_in_wrong_units_is_reported(tmp_path):
 def test_benchmarks_place_the_truth_in_a_reconstructed_mesh_frame(scan_folder):
     from spot_pipeline.bench.meshes import true_frames
 
-    plan = runner.make_plan(scan_folder, until="reconstruct")
-    frames = true_frames(scan_folder, plan)
-    for name, (mesh, info, _) in _reconstruct(scan_folder).items():
+    reconstructed = _reconstruct(scan_folder)
+    frames = true_frames(scan_folder, runner.make_plan(scan_folder, until="reconstruct"))
+    for name, (mesh, info, _) in reconstructed.items():
         truth = trimesh.load(scan_folder / "gt" / "meshes" / f"{name}.ply")
         placed = mesh.copy()
         placed.apply_transform(np.linalg.inv(frames[name]))  # mesh frame → true object frame
