@@ -7,6 +7,7 @@ import json
 import av
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.camera import intrinsics
@@ -107,7 +108,7 @@ def test_lidar_loses_dark_surfaces_and_smooths_edges():
 
 
 def _sphere_scene(material) -> FrameScene:
-    sphere = ObjectModel("ball", __import__("trimesh").creation.icosphere(4, 0.05))
+    sphere = ObjectModel("ball", trimesh.creation.icosphere(4, 0.05))
     sphere.mesh.visual.vertex_colors = np.tile([120, 60, 40, 255], (len(sphere.mesh.vertices), 1))
     data = MeshData.from_trimesh(sphere.mesh, material)
     X_WTab = make_pose(np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]), [0, -0.5, -0.6])

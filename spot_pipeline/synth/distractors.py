@@ -11,7 +11,15 @@ from scipy.spatial.transform import Rotation
 
 from spot_pipeline.camera import project
 from spot_pipeline.geometry import invert, make_pose, transform_points
-from spot_pipeline.synth.meshes import GLAZE, MATTE, METAL, PLASTIC, ObjectModel, finish_model
+from spot_pipeline.synth.meshes import (
+    GLAZE,
+    MATTE,
+    METAL,
+    PLASTIC,
+    ObjectModel,
+    finish_model,
+    footprint_radius,
+)
 from spot_pipeline.synth.texture import printed_text, value_noise
 
 CLEARANCE_M = 0.04  # between a distractor and anything the task moves
@@ -78,10 +86,6 @@ DISTRACTORS: dict[str, Callable[[], ObjectModel]] = {
 }
 
 
-def _footprint_radius(model: ObjectModel) -> float:
-    return float(np.linalg.norm(model.mesh.vertices[:, :2], axis=1).max())
-
-
 def place_distractors(
     rng: np.random.Generator,
     count: int,
@@ -105,7 +109,7 @@ def place_distractors(
     placed: list[tuple[ObjectModel, np.ndarray]] = []
     occupied = list(keep_out_Tab)
     for model in chosen:
-        radius = _footprint_radius(model)
+        radius = footprint_radius(model.mesh)
         for _ in range(300):
             xy = centre + rng.uniform(0.12, 0.4) * np.array(
                 [np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a)]

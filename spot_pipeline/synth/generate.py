@@ -14,7 +14,7 @@ from spot_pipeline import progress
 from spot_pipeline.camera import intrinsics, scale_intrinsics
 from spot_pipeline.geometry import interpolate, invert, make_pose, transform_points
 from spot_pipeline.synth.camera_paths import arkit_error, handheld_path, orbit_path
-from spot_pipeline.synth.meshes import ObjectModel, hand_mesh
+from spot_pipeline.synth.meshes import ObjectModel, footprint_radius, hand_mesh
 from spot_pipeline.synth.phone import (
     PhoneCamera,
     blur_and_skew,
@@ -178,7 +178,7 @@ def _distractors(config: SynthConfig, rng, X_WTab, X_WC0, objects: dict, X_WH: n
     X_TabW = invert(X_WTab)
     keep_out = []
     for model, X_WO in objects.values():
-        radius = float(np.linalg.norm(model.mesh.vertices[:, :2], axis=1).max())
+        radius = footprint_radius(model.mesh)
         for X in X_WO[:: max(len(X_WO) // 40, 1)]:
             keep_out.append((transform_points(X_TabW @ X, np.zeros((1, 3)))[0, :2], radius))
     for X in X_WH[:: max(len(X_WH) // 40, 1)]:

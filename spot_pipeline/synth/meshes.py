@@ -80,6 +80,11 @@ def _finish(parts_union: trimesh.Trimesh, colour: Callable[[np.ndarray], np.ndar
     return mesh
 
 
+def footprint_radius(mesh: trimesh.Trimesh) -> float:
+    """How far the mesh reaches from its frame's z axis (m): the radius of its footprint."""
+    return float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
+
+
 def finish_model(
     name: str,
     parts_union: trimesh.Trimesh,
@@ -91,7 +96,7 @@ def finish_model(
     mesh = _finish(parts_union, albedo)
     dims = {
         "height": float(mesh.bounds[1, 2]),
-        "radius": float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max()),
+        "radius": footprint_radius(mesh),
     }
     return ObjectModel(
         name, mesh, dims=dims, symmetric_about_z=symmetric_about_z, albedo=albedo, material=material

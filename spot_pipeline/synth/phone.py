@@ -6,6 +6,7 @@ The renderer hands this module linear radiance; nothing here knows about the sce
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -95,12 +96,16 @@ def plan_exposure(
     return ExposurePlan(exposure, white_balance, gain, shutter)
 
 
+@functools.lru_cache(maxsize=4)
 def _vignette(height: int, width: int, strength: float) -> np.ndarray:
+    """Light kept per pixel (H, W, 1): the same for every frame of a video, so made once."""
     y, x = np.mgrid[0:height, 0:width].astype(np.float32)
     r2 = ((x - (width - 1) / 2) ** 2 + (y - (height - 1) / 2) ** 2) / (
         ((width - 1) / 2) ** 2 + ((height - 1) / 2) ** 2
     )
-    return (1.0 - strength * r2)[:, :, None]
+    light = (1.0 - strength * r2)[:, :, None]
+    light.flags.writeable = False  # shared by every caller through the cache
+    return light
 
 
 def camera_image(

@@ -234,9 +234,8 @@ class FrameScene:
             mesh, X_WO = self.objects[g]
             tri = mesh.faces[primitive[sel]]
             u, v = uv[sel, 0:1], uv[sel, 1:2]
-            colors, vnormals = mesh.colors32, mesh.normals32
-            albedo[sel] = colors[tri[:, 0]] * (1 - u - v) + colors[tri[:, 1]] * u + colors[tri[:, 2]] * v
-            n_O = vnormals[tri[:, 0]] * (1 - u - v) + vnormals[tri[:, 1]] * u + vnormals[tri[:, 2]] * v
+            albedo[sel] = _barycentric(mesh.colors32, tri, u, v)
+            n_O = _barycentric(mesh.normals32, tri, u, v)
             n_W = n_O @ X_WO[:3, :3].T.astype(np.float32)
             normals[sel] = n_W / np.maximum(np.linalg.norm(n_W, axis=1, keepdims=True), 1e-6)
         facing = np.einsum("ij,ij->i", normals, view)
@@ -270,19 +269,14 @@ class FrameScene:
             mesh, X_WO = self.objects[g]
             tri = mesh.faces[primitive[sel]]
             u, v = uv[sel, 0:1], uv[sel, 1:2]
-            n_O = (
-                mesh.normals32[tri[:, 0]] * (1 - u - v)
-                + mesh.normals32[tri[:, 1]] * u
-                + mesh.normals32[tri[:, 2]] * v
-            )
+            n_O = _barycentric(mesh.normals32, tri, u, v)
             n_W = n_O @ X_WO[:3, :3].T.astype(np.float32)
             normals[sel] = n_W / np.maximum(np.linalg.norm(n_W, axis=1, keepdims=True), 1e-6)
             if mesh.albedo is not None:
                 points_O = transform_points(invert(X_WO), points_W.astype(np.float64))
                 albedo[sel] = np.clip(mesh.albedo(points_O), 0, 1)
             else:
-                c = mesh.colors32
-                albedo[sel] = c[tri[:, 0]] * (1 - u - v) + c[tri[:, 1]] * u + c[tri[:, 2]] * v
+                albedo[sel] = _barycentric(mesh.colors32, tri, u, v)
             specular[sel], shininess[sel] = mesh.material.specular, mesh.material.shininess
         facing = np.einsum("ij,ij->i", normals, view)
         normals *= np.where(facing > 0, -1.0, 1.0).astype(np.float32)[:, None]  # towards the camera
@@ -304,6 +298,11 @@ class FrameScene:
         missed = geometry >= len(self.instances)
         radiance[missed] = 0
         return radiance.astype(np.float32), reflectance.astype(np.float32), glare.astype(np.float32)
+
+
+def _barycentric(values: np.ndarray, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Per-vertex values (V, C) interpolated at hits on triangles tri (N, 3) with coordinates u, v (N, 1)."""
+    return values[tri[:, 0]] * (1 - u - v) + values[tri[:, 1]] * u + values[tri[:, 2]] * v
 
 
 @functools.lru_cache(maxsize=8)
