@@ -423,16 +423,21 @@ BENCHMARKS = (
 def bench(
     name: str = typer.Argument("cache", help=f"Which benchmark: {', '.join(BENCHMARKS)}."),
     out: Path | None = typer.Option(None, "--out", help="Also write the JSON result here."),
-    realism: str = typer.Option("phone", "--realism", help="track, export: synthetic images: phone or none."),
+    realism: str = typer.Option("phone", "--realism", help="track/export/train: images, phone or none."),
     meshes: str = typer.Option(
-        "scan", "--meshes", help="track, export: objects reconstructed from scans (scan) or the true meshes."
+        "scan", "--meshes", help="track/export/train: meshes from the scans (scan) or true ones."
     ),
     easy: bool = typer.Option(
-        True, "--easy/--no-easy", help="track: also run the easy case (none/exact) beside, for comparison."
+        True,
+        "--easy/--no-easy",
+        help="track, export, train: also run the easy case (none/exact) beside, for comparison.",
     ),
     methods: str | None = typer.Option(None, "--methods", help="track: comma-separated tracking methods."),
     tasks: str | None = typer.Option(None, "--tasks", help="track, export: comma-separated tasks."),
     demos: int = typer.Option(3, "--demos", min=1, help="track, export: demos per task."),
+    workdir: Path | None = typer.Option(
+        None, "--workdir", help="track/export/train: keep the demos here, reused next run."
+    ),
 ) -> None:
     """Run a benchmark and print its JSON result."""
     if name not in BENCHMARKS:
@@ -472,14 +477,16 @@ def bench(
                 None, f"--methods {methods}: unknown {', '.join(unknown)} (known: {', '.join(METHODS)})"
             )
         task_list = tuple(tasks.split(",")) if tasks else TASK_SET
-        result = bench_track(demos, methods=chosen, tasks=task_list, settings=settings)
+        result = bench_track(demos, methods=chosen, tasks=task_list, settings=settings, workdir=workdir)
         Console(stderr=True).print(table(result))
     elif name == "export":
         from spot_pipeline.bench.export import bench_export
         from spot_pipeline.bench.export import table as export_table
+        from spot_pipeline.bench.track import EASY
 
         export_tasks = {"tasks": tuple(tasks.split(","))} if tasks else {}
-        result = bench_export(demos, realism=realism, meshes=meshes, **export_tasks)
+        settings = ((realism, meshes),) + ((EASY,) if easy and (realism, meshes) != EASY else ())
+        result = bench_export(demos, settings=settings, workdir=workdir, **export_tasks)
         Console(stderr=True).print(export_table(result))
     elif name == "predict":
         from spot_pipeline.bench.predict import bench_predict
@@ -491,10 +498,12 @@ def bench(
         result = bench_evaluate()
         Console(stderr=True).print((WORKDIR / "eval" / "results.md").read_text())
     else:
+        from spot_pipeline.bench.track import EASY
         from spot_pipeline.bench.train import bench_train
         from spot_pipeline.bench.train import table as train_table
 
-        result = bench_train()
+        settings = ((realism, meshes),) + ((EASY,) if easy and (realism, meshes) != EASY else ())
+        result = bench_train(workdir, settings=settings)
         Console(stderr=True).print(train_table(result))
     from spot_pipeline.bench.provenance import provenance
 

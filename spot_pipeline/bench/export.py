@@ -16,7 +16,16 @@ from scipy.spatial.transform import Rotation
 
 from spot_pipeline import runner
 from spot_pipeline.bench.meshes import true_frames
-from spot_pipeline.bench.track import MIN_VISIBLE, synth_config, visibility
+from spot_pipeline.bench.track import (
+    EASY,
+    HEADLINE,
+    MIN_VISIBLE,
+    folder_name,
+    generate_once,
+    setting_root,
+    synth_config,
+    visibility,
+)
 from spot_pipeline.geometry import invert
 from spot_pipeline.metrics import add_s, auc
 from spot_pipeline.synth.generate import SynthConfig, generate
@@ -34,24 +43,29 @@ def bench_export(
     seed: int = 0,
     timed_demos: int = 8,
     tasks=tuple(TASKS),
-    realism: str = "phone",
-    meshes: str = "scan",
+    settings: tuple[tuple[str, str], ...] = (HEADLINE, EASY),
+    workdir: Path | None = None,
 ) -> dict:
-    """Accuracy of the exported trajectories per task, and the wall time of a cold `run`."""
+    """Accuracy of the exported trajectories per setting (realism, meshes) and task, and the wall time
+    of a cold `run`. With a workdir, the demos are kept there and reused (the same as bench track's)."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for task in tasks:
-            folder = Path(tmp) / task
-            generate(synth_config(task, demos_per_task, seed, realism, meshes), folder)
-            plan = runner.make_plan(folder, overrides={"export": {"format": "lerobot"}})
-            _run(plan)
-            frames = true_frames(folder, plan)
-            rows += [score_episode(folder, plan, capture, task, frames) for capture in _captures(plan)]
+        for realism, meshes in settings:
+            root = setting_root(Path(workdir or tmp), realism, meshes, demos_per_task, seed)
+            for task in tasks:
+                folder = root / folder_name(task)
+                generate_once(synth_config(task, demos_per_task, seed, realism, meshes), folder)
+                plan = runner.make_plan(folder, overrides={"export": {"format": "lerobot"}})
+                _run(plan)
+                frames = true_frames(folder, plan)
+                rows += [
+                    {"realism": realism, "meshes": meshes, **score_episode(folder, plan, c, task, frames)}
+                    for c in _captures(plan)
+                ]
         timing = time_cold_run(Path(tmp) / "timed", timed_demos, seed) if timed_demos else None
     return {
         "benchmark": "export",
-        "realism": realism,
-        "meshes": meshes,
+        "settings": [list(s) for s in settings],
         "summary": summarise(rows),
         "timing": timing,
         "rows": rows,
@@ -141,14 +155,17 @@ def score_episode(folder: Path, plan, capture: str, task: str, frames: dict[str,
 
 
 def summarise(rows: list[dict]) -> list[dict]:
-    """Per task: mean ADD-S AUC, the largest grasp/release/tilt errors, keyframes per episode."""
+    """Per setting and task: mean ADD-S AUC, the largest grasp/release/tilt errors, keyframes per
+    episode."""
     out = []
     by_task = defaultdict(list)
     for r in rows:
-        by_task[r["task"]].append(r)
-    for task, group in by_task.items():
+        by_task[r.get("realism", "?"), r.get("meshes", "?"), r["task"]].append(r)
+    for (realism, meshes, task), group in by_task.items():
         out.append(
             {
+                "realism": realism,
+                "meshes": meshes,
                 "task": task,
                 "episodes": len(group),
                 "adds_auc": round(float(np.mean([r["adds_auc"] for r in group])), 2),
@@ -183,16 +200,28 @@ def time_cold_run(folder: Path, demos: int, seed: int) -> dict:
 
 
 def table(result: dict) -> str:
-    """The summary and the timing as Markdown."""
+    """The summary, each setting side by side per task, and the timing as Markdown."""
+    settings = [tuple(s) for s in result.get("settings", [])] or sorted(
+        {(r.get("realism", "?"), r.get("meshes", "?")) for r in result["summary"]}
+    )
+    names = " · ".join(f"{r}/{m}" for r, m in settings)
     lines = [
-        "| task | episodes | ADD-S AUC (X_TS, seen) | ADD-S AUC (all) | grasp Δ | release Δ | tilt Δ ° |",
+        f"ADD-S AUC of X_TS (on the frames where the source is seen, and on all); the largest grasp,\n"
+        f"release (frames) and tilt (degrees) errors. Each cell: {names}.\n",
+        "| task | episodes | ADD-S AUC (seen) | ADD-S AUC (all) | grasp Δ | release Δ | tilt Δ ° |",
         "|---|---|---|---|---|---|---|",
     ]
-    for r in result["summary"]:
+    by_key = {(r.get("realism", "?"), r.get("meshes", "?"), r["task"]): r for r in result["summary"]}
+    for task in dict.fromkeys(r["task"] for r in result["summary"]):
+        cells = [by_key.get((*s, task)) for s in settings]
+
+        def cell(key: str, fmt: str, cells=cells) -> str:
+            return " · ".join("–" if c is None else format(c[key], fmt) for c in cells)
+
         lines.append(
-            f"| {r['task']} | {r['episodes']} | {r['adds_auc']:.1f} | {r['adds_auc_all_frames']:.1f} | "
-            f"{r['grasp_error_max_frames']:.0f} | {r['release_error_max_frames']:.0f} | "
-            f"{r['tilt_error_max_deg']:.2f} |"
+            f"| {task} | {cell('episodes', 'd')} | {cell('adds_auc', '.1f')} | "
+            f"{cell('adds_auc_all_frames', '.1f')} | {cell('grasp_error_max_frames', '.0f')} | "
+            f"{cell('release_error_max_frames', '.0f')} | {cell('tilt_error_max_deg', '.2f')} |"
         )
     t = result["timing"]
     if t is None:

@@ -52,16 +52,20 @@ def bench_track(
     methods=METHODS,
     tasks=TASK_SET,
     settings: tuple[tuple[str, str], ...] = (HEADLINE, EASY),
+    workdir: Path | None = None,
 ) -> dict:
     """Accuracy (ADD and ADD-S AUC, rotation and translation error), losses, registration and speed,
-    per (realism, meshes) setting."""
+    per (realism, meshes) setting. With a workdir, the demos (and their caches) are kept there and
+    reused by the next run with the same demos and seed, so a change to the methods is measured
+    without generating the data again."""
     rows, recovery, reconstructions, failures = [], [], [], []
     for realism, meshes in settings:
         setting = {"realism": realism, "meshes": meshes}
         with tempfile.TemporaryDirectory() as tmp:
+            root = setting_root(Path(workdir or tmp), realism, meshes, demos_per_task, seed)
             for task in tasks:
-                folder = Path(tmp) / task.replace(":", "_").replace(",", "_")
-                generate(synth_config(task, demos_per_task, seed, realism, meshes), folder)
+                folder = root / folder_name(task)
+                generate_once(synth_config(task, demos_per_task, seed, realism, meshes), folder)
                 scored = [{**setting, **r} for r in score_folder(folder, task, methods)]
                 failures += [r for r in scored if "failed" in r]
                 rows += [r for r in scored if "failed" not in r]
@@ -74,8 +78,8 @@ def bench_track(
                 ("slip", {"slip": (0.45, 15.0, 0.02)}),
                 ("look-away", {"look_away": (0.3, 10)}),
             ):
-                folder = Path(tmp) / case
-                generate(synth_config("mug-on-coaster", 1, seed + 1, realism, meshes, **extra), folder)
+                folder = root / case
+                generate_once(synth_config("mug-on-coaster", 1, seed + 1, realism, meshes, **extra), folder)
                 for row in score_folder(folder, "mug-on-coaster", methods, keep_errors=True):
                     if "failed" in row:
                         failures.append({**setting, "case": case, **row})
@@ -90,6 +94,23 @@ def bench_track(
         "failures": failures,
         "rows": rows,
     }
+
+
+def setting_root(base: Path, realism: str, meshes: str, demos: int, seed: int) -> Path:
+    """Where one setting's demos live under a benchmark's work folder (shared by track and export:
+    they synthesise the same demos)."""
+    return base / f"{realism}-{meshes}-d{demos}-s{seed}"
+
+
+def folder_name(task: str) -> str:
+    """A task's demo folder name (a YCB pair's name has a colon and a comma)."""
+    return task.replace(":", "_").replace(",", "_")
+
+
+def generate_once(config: SynthConfig, folder: Path) -> None:
+    """Generate the demos unless a finished folder is already there (spot.yaml is written last)."""
+    if not (folder / "spot.yaml").is_file():
+        generate(config, folder)
 
 
 def summarise(rows: list[dict]) -> list[dict]:

@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from spot_pipeline import runner
 from spot_pipeline.bench.meshes import true_frames
 from spot_pipeline.bench.predict import predict_times_ms
+from spot_pipeline.bench.track import HEADLINE
 from spot_pipeline.bench.train_data import BenchData, build
 from spot_pipeline.geometry import invert, rotation_distance
 from spot_pipeline.policy.data import Demo, Symmetry, read_dataset, read_symmetries
@@ -141,53 +142,12 @@ def bench_train(
     multi_task_steps: int | None = None,
     rollout_seeds: int = 5,
     tasks=tuple(TASKS),
+    settings: tuple[tuple[str, str], ...] = (HEADLINE,),
 ) -> dict:
-    """Per-task and multi-task policies on render-and-compare tracks, per-task on point-tracking ones."""
+    """Per-task and multi-task policies on render-and-compare tracks, per-task on point-tracking ones,
+    for each setting (realism, meshes) of the synthetic demos."""
     config = config or TrainConfig()
-    with tempfile.TemporaryDirectory() as tmp:
-        data = build(Path(workdir or tmp), demos, seed, tasks=tasks)
-        split, held_captures = {}, {}
-        for d in data:
-            captures = sorted(p.name for p in (d.folder / "demos").iterdir())
-            held_captures[d.task] = captures[train_demos:]
-            for tracker, folder in d.datasets.items():
-                # Split by capture: a tracker whose export skipped a demo trains on fewer, never on a
-                # held-out one.
-                episodes = read_dataset(folder)
-                train_set = [e for e in episodes if e.capture in captures[:train_demos]]
-                held = [e for e in episodes if e.capture in held_captures[d.task]]
-                split[d.task, tracker] = (train_set, held, read_symmetries(folder))
-        rows, timing = [], {}
-        trained = {}
-        for d in data:
-            for tracker in d.datasets:
-                train_set, held_out, symmetries = split[d.task, tracker]
-                policy, history = train(train_set, config, symmetries)
-                trained[d.task, tracker] = policy
-                timing[f"{d.task}/{tracker}"] = round(history["wall_s"][0], 1)
-        multi = None
-        if len(data) > 1:
-            all_train = [e for d in data for e in split[d.task, "render-compare"][0]]
-            symmetries = {k: v for d in data for k, v in split[d.task, "render-compare"][2].items()}
-            steps = multi_task_steps or config.steps * len(data)
-            multi_config = dataclasses.replace(config, steps=steps)
-            multi, history = train(all_train, multi_config, symmetries)
-            timing["multi-task/render-compare"] = round(history["wall_s"][0], 1)
-        for d in data:
-            _, held_out, symmetries = split[d.task, "render-compare"]
-            truths = held_out_truth(d, held_captures[d.task])
-            symmetry = symmetries.get(d.task, Symmetry())
-            models = [(f"per-task/{t}", trained[d.task, t], split[d.task, t][1]) for t in d.datasets]
-            if multi is not None:
-                models.append(("multi-task/render-compare", multi, held_out))
-            for name, policy, demos_held in models:
-                result = score(policy, d.task, truths, demos_held, symmetry, rollout_seeds)
-                rows.append({"task": d.task, "model": name, **result})
-        first = data[0]
-        latency = predict_latency_ms(
-            trained[first.task, "render-compare"], split[first.task, "render-compare"][0][0]
-        )
-    return {
+    result = {
         "benchmark": "train",
         "config": {
             "demos": demos,
@@ -197,30 +157,102 @@ def bench_train(
             "train": dataclasses.asdict(config),
             "multi_task_steps": multi_task_steps or config.steps * len(tasks),
         },
-        "episodes": {f"{t}/{k}": [len(v[0]), len(v[1])] for (t, k), v in split.items()},
-        "train_wall_s": timing,
-        "predict_ms": round(latency, 2),
-        "summary": [{k: v for k, v in r.items() if k != "rollouts"} for r in rows],
+        "settings": [list(s) for s in settings],
+        "episodes": {},
+        "train_wall_s": {},
+        "predict_ms": {},
+        "summary": [],
+        "rows": [],
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        for realism, meshes in settings:
+            name = f"{realism}/{meshes}"
+            root = Path(workdir or tmp) / f"{realism}-{meshes}"
+            data = build(root, demos, seed, tasks=tasks, realism=realism, meshes=meshes)
+            one = _train_and_score(data, train_demos, config, multi_task_steps, rollout_seeds)
+            rows = [{"realism": realism, "meshes": meshes, **r} for r in one["rows"]]
+            result["episodes"].update({f"{name}/{k}": v for k, v in one["episodes"].items()})
+            result["train_wall_s"].update({f"{name}/{k}": v for k, v in one["timing"].items()})
+            result["predict_ms"][name] = round(one["latency"], 2)
+            result["summary"] += [{k: v for k, v in r.items() if k != "rollouts"} for r in rows]
+            result["rows"] += rows
+    return result
+
+
+def _train_and_score(
+    data: list[BenchData],
+    train_demos: int,
+    config: TrainConfig,
+    multi_task_steps: int | None,
+    rollout_seeds: int,
+) -> dict:
+    """Train every policy on one setting's datasets and score it on the held-out demos."""
+    split, held_captures = {}, {}
+    for d in data:
+        captures = sorted(p.name for p in (d.folder / "demos").iterdir())
+        held_captures[d.task] = captures[train_demos:]
+        for tracker, folder in d.datasets.items():
+            # Split by capture: a tracker whose export skipped a demo trains on fewer, never on a
+            # held-out one.
+            episodes = read_dataset(folder)
+            train_set = [e for e in episodes if e.capture in captures[:train_demos]]
+            held = [e for e in episodes if e.capture in held_captures[d.task]]
+            split[d.task, tracker] = (train_set, held, read_symmetries(folder))
+    rows, timing, trained = [], {}, {}
+    for d in data:
+        for tracker in d.datasets:
+            train_set, _, symmetries = split[d.task, tracker]
+            policy, history = train(train_set, config, symmetries)
+            trained[d.task, tracker] = policy
+            timing[f"{d.task}/{tracker}"] = round(history["wall_s"][0], 1)
+    multi = None
+    if len(data) > 1:
+        all_train = [e for d in data for e in split[d.task, "render-compare"][0]]
+        symmetries = {k: v for d in data for k, v in split[d.task, "render-compare"][2].items()}
+        steps = multi_task_steps or config.steps * len(data)
+        multi, history = train(all_train, dataclasses.replace(config, steps=steps), symmetries)
+        timing["multi-task/render-compare"] = round(history["wall_s"][0], 1)
+    for d in data:
+        _, held_out, symmetries = split[d.task, "render-compare"]
+        truths = held_out_truth(d, held_captures[d.task])
+        symmetry = symmetries.get(d.task, Symmetry())
+        models = [(f"per-task/{t}", trained[d.task, t], split[d.task, t][1]) for t in d.datasets]
+        if multi is not None:
+            models.append(("multi-task/render-compare", multi, held_out))
+        for name, policy, demos_held in models:
+            result = score(policy, d.task, truths, demos_held, symmetry, rollout_seeds)
+            rows.append({"task": d.task, "model": name, **result})
+    first = data[0]
+    first_demo = split[first.task, "render-compare"][0][0]
+    latency = predict_latency_ms(trained[first.task, "render-compare"], first_demo)
+    return {
         "rows": rows,
+        "timing": timing,
+        "latency": latency,
+        "episodes": {f"{t}/{k}": [len(v[0]), len(v[1])] for (t, k), v in split.items()},
     }
 
 
 def table(result: dict) -> str:
-    """One line per task × model, and the timings, as Markdown."""
+    """One line per setting × task × model, and the timings, as Markdown."""
     lines = [
-        "| task | model | success (2 cm, 10°) | tilt kept | end fired | end ±1 keyframe | median error |",
-        "|---|---|---|---|---|---|---|",
+        "| setting | task | model | success (2 cm, 10°) | tilt kept | end fired | end ±1 keyframe | "
+        "median error |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     by_model = defaultdict(list)
     for r in result["summary"]:
-        by_model[r["model"]].append(r["success_rate"])
+        setting = f"{r.get('realism', '?')}/{r.get('meshes', '?')}"
+        by_model[setting, r["model"]].append(r["success_rate"])
         lines.append(
-            f"| {r['task']} | {r['model']} | {100 * r['success_rate']:.0f}% | "
+            f"| {setting} | {r['task']} | {r['model']} | {100 * r['success_rate']:.0f}% | "
             f"{100 * r['tilt_ok_rate']:.0f}% | "
             f"{100 * r['fired_rate']:.0f}% | {100 * r['end_within_1_keyframe']:.0f}% | "
             f"{100 * r['final_error_m_median']:.1f} cm, {r['final_error_deg_median']:.1f}° |"
         )
-    means = ", ".join(f"{m} {100 * np.mean(v):.0f}%" for m, v in by_model.items())
+    means = ", ".join(f"{s} {m} {100 * np.mean(v):.0f}%" for (s, m), v in by_model.items())
     times = ", ".join(f"{k} {v} s" for k, v in result["train_wall_s"].items())
-    lines += [f"\nmean success: {means}", f"training: {times}", f"one predict: {result['predict_ms']} ms"]
+    predict = result["predict_ms"]
+    predict = ", ".join(f"{k} {v}" for k, v in predict.items()) if isinstance(predict, dict) else predict
+    lines += [f"\nmean success: {means}", f"training: {times}", f"one predict (ms): {predict}"]
     return "\n".join(lines)
