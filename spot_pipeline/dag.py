@@ -17,7 +17,7 @@ from spot_pipeline.params import build_params
 from spot_pipeline.stage import Stage, load_stage
 
 # The pipeline, in dependency order: the one place that lists the stages. A stage that is
-# not built yet is absent here rather than a stub (see DESIGN.md section 1 for the full DAG).
+# not built yet is absent here rather than a stub (docs/architecture.md draws the full DAG).
 PIPELINE: tuple[str, ...] = (
     "stages.ingest",
     "stages.reconstruct",

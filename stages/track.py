@@ -222,7 +222,7 @@ def _row(frame, role: str, name: str, step) -> dict:
 
 
 def _write(out_dir: Path, rows: list[dict], masks: dict, objects: dict, capture: Capture) -> None:
-    """tracks.parquet (DESIGN.md section 4) and the rendered masks, bit-packed per object."""
+    """tracks.parquet (columns in docs/architecture.md) and the rendered masks, bit-packed per object."""
     schema = pa.schema(
         [
             ("frame_index", pa.int32()),

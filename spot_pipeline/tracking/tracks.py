@@ -1,4 +1,4 @@
-"""Reading `tracks.parquet` (DESIGN.md section 4) back into pose arrays, one track per role."""
+"""Reading `tracks.parquet` (columns in docs/architecture.md) back into pose arrays, one track per role."""
 
 from __future__ import annotations
 
