@@ -26,6 +26,7 @@ from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register, standing_rotations
 from spot_pipeline.tracking.score import confidence
+from spot_pipeline.tracking.spin import best_spin, spun, turn_gain
 from spot_pipeline.tracking.tracker import ObjectTracker
 from stages.track import POSE_COLUMNS, load_masks
 
@@ -489,3 +490,34 @@ def test_standing_rotations_keep_the_object_up_at_every_turn():
     np.testing.assert_allclose(R_WO @ up_O, np.tile([0.0, 0.0, 1.0], (36, 1)), atol=1e-9)
     turns = Rotation.from_matrix(R_WO[1:] @ R_WO[0].T).magnitude()
     np.testing.assert_allclose(np.sort(np.minimum(turns, 2 * np.pi - turns))[[0, -1]], [np.pi / 18, np.pi])
+
+
+def _handled_cup() -> TrackedObject:
+    """A cup with a handle on +x: blue body, white handle (vertex colours, as a scan has them)."""
+    body = trimesh.creation.cylinder(radius=0.04, height=0.095, sections=48)
+    handle = trimesh.creation.box((0.03, 0.012, 0.05))
+    handle.apply_translation([0.052, 0.0, 0.0])
+    for part, colour in ((body, [40, 70, 200, 255]), (handle, [230, 230, 230, 255])):
+        part.visual.vertex_colors = np.tile(colour, (len(part.vertices), 1))
+    return TrackedObject("cup", trimesh.util.concatenate([body, handle]))
+
+
+def test_a_colour_cast_does_not_keep_a_visible_handle_hidden():
+    """The phone's white balance and a scan's baked light tint the whole view against the mesh's colours;
+    the turn check still finds the handle that the pose has turned out of sight."""
+    obj = _handled_cup()
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    size = (160, 120)
+    # Standing, seen from the side and a little above, the handle to the right.
+    X_CO = make_pose(cv2.Rodrigues(np.array([1.9, 0.0, 0.0]))[0], [0.0, 0.0, 0.5])
+    rendered = obj.renderer.render(K, X_CO[None], size, colours=True)
+    table = np.full(size[::-1], 0.8, np.float32)
+    depth = np.where(rendered.depth[0] > 0, rendered.depth[0], table).astype(np.float32)
+    cast = np.array([1.3, 1.0, 0.7])  # a warm white balance
+    colour = np.where(rendered.mask[0][..., None], rendered.colour[0], [0.45, 0.3, 0.2]) * cast
+    obs = Observation(depth, K, np.clip(colour * 255, 0, 255).astype(np.uint8))
+    hidden = spun(X_CO, obj.spin_axis, np.radians([180.0]))[0]  # the handle turned to the back
+    turned, turn = best_spin(obs, obj, hidden, obj.spin_axis)
+    assert turned is not None and turn == 12
+    assert turn_gain(obs, obj, hidden, turned) > 0
+    assert add(turned[None], X_CO[None], obj.samples_O)[0] < 0.005

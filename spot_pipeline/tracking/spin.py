@@ -22,6 +22,26 @@ def spun(X_CO: np.ndarray, axis: Axis, angles: np.ndarray) -> np.ndarray:
     return out
 
 
+DEPTH_AGREE_M = 0.012  # observed within this of a turn's render: that turn puts the object there
+BEHIND_M = 0.03  # observed this far behind a turn's render: background where the turn claims object
+COARSE_CELLS, FINE_CELLS = 40, 64  # crop resolutions of the first scoring of every turn and the finer one
+# A pixel's chromaticity may differ from the mesh's by this much more than the view's typical difference.
+COLOUR_TOLERANCE = 0.12
+
+
+def _colour_agrees(rendered: np.ndarray, observed: np.ndarray, at_depth: np.ndarray) -> np.ndarray:
+    """Where a render's colours (B, H, W, 3) match the observed ones (H, W, 3), both in [0, 1].
+
+    Judged against the typical difference over the pixels at the right depth, pooled over all turns so
+    that no turn gains by it: a scanned mesh's colours carry the scan's light and the phone's white
+    balance drifts, a cast over the whole object that an absolute threshold took for a mismatch
+    almost everywhere (a mug's hidden handle stayed hidden).
+    """
+    difference = np.abs(chromaticity(rendered) - chromaticity(observed)[None]).sum(axis=-1)
+    typical = float(np.median(difference[at_depth])) if at_depth.any() else 0.0
+    return difference < typical + COLOUR_TOLERANCE
+
+
 def _scores(obs: Observation, obj: TrackedObject, candidates: np.ndarray, box, cells: int) -> np.ndarray:
     """How well each turned pose explains the view: the share of the object's observed pixels it covers
     at the right depth and colour, less the share of its pixels where background shows far behind.
@@ -35,13 +55,13 @@ def _scores(obs: Observation, obj: TrackedObject, candidates: np.ndarray, box, c
     seen = rendered.depth > 0  # (B, H, W)
     if not seen.any():
         return np.zeros(len(candidates))
-    agrees = seen & (np.abs(depth_o[None] - rendered.depth) < 0.012)
+    agrees = seen & (np.abs(depth_o[None] - rendered.depth) < DEPTH_AGREE_M)
     if obs.rgb is not None and rendered.colour is not None:
         rgb_o = sample_crop(obs.rgb, box, cells).astype(np.float32) / 255.0
-        agrees &= np.abs(chromaticity(rendered.colour) - chromaticity(rgb_o)[None]).sum(axis=-1) < 0.12
+        agrees &= _colour_agrees(rendered.colour, rgb_o, agrees)
     observed = agrees.any(axis=0)
     explained = (agrees & observed[None]).sum(axis=(1, 2)) / max(int(observed.sum()), 1)
-    behind = seen & (depth_o[None] > rendered.depth + 0.03)
+    behind = seen & (depth_o[None] > rendered.depth + BEHIND_M)
     contradicted = behind.sum(axis=(1, 2)) / np.maximum(seen.sum(axis=(1, 2)), 1)
     return explained - contradicted
 
@@ -63,12 +83,27 @@ def best_spin(
         return None, 0
     box = square_box(box)
     candidates = spun(X_CO, axis, np.arange(steps) * 2 * np.pi / steps)
-    first = _scores(obs, obj, candidates, box, 40)  # a body of revolution turned in place needs no refit
+    # A body of revolution turned in place needs no refit to be scored.
+    first = _scores(obs, obj, candidates, box, COARSE_CELLS)
     order = [0] + [int(k) for k in np.argsort(-first) if k != 0][:finalists]
     full = refine_config or RefineConfig(renders=2, iterations=3, window_px=(3, 2, 1))
     final = np.stack([candidates[0]] + [refine(obs, obj, candidates[k], full).X_CO for k in order[1:]])
-    second = _scores(obs, obj, final, box, 64)
+    second = _scores(obs, obj, final, box, FINE_CELLS)
     winner = int(np.argmax(second))
     if winner == 0 or second[winner] < second[0] + margin:
         return None, 0
     return final[winner], order[winner]
+
+
+def turn_gain(obs: Observation, obj: TrackedObject, X_CO: np.ndarray, X_turned: np.ndarray) -> float:
+    """How much better X_turned explains the view than X_CO, on the turn checks' fine score.
+
+    The depth fit alone cannot judge a turn: it averages over the rendered pixels only, and a scanned
+    handle, blobby and seen through depth smoothed over its edges, fits worse than the body that hides
+    it, so turning a visible handle out of sight raises the fit.
+    """
+    box = obj.box(obs.K, X_CO, pad=0.15)
+    if box is None:
+        return 0.0
+    scores = _scores(obs, obj, np.stack([X_CO, X_turned]), square_box(box), FINE_CELLS)
+    return float(scores[1] - scores[0])

@@ -17,7 +17,7 @@ from spot_pipeline.tracking.redetect import colour_candidates, colour_histogram
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.register import register
 from spot_pipeline.tracking.score import confidence, score_poses
-from spot_pipeline.tracking.spin import best_spin
+from spot_pipeline.tracking.spin import best_spin, turn_gain
 
 TRACKED, LOST, REINIT = "tracked", "lost", "reinit"
 SAME_START_M = 0.002  # refinements started this close end in the same place: one is enough
@@ -271,7 +271,8 @@ class ObjectTracker:
                 if confirmed:
                     X_turned = refine(obs, self.obj, turned, config.refine).X_CO
                     fit_turned, judged_turned, rendered_turned = self._judge(obs, X_turned)
-                    if judged_turned and fit_turned >= fit - 0.02:  # the turn must not fit the depth worse
+                    gain = turn_gain(obs, self.obj, X_CO, X_turned)  # refined, it must still explain more
+                    if judged_turned and fit_turned >= config.lose and gain > 0:
                         X_CO, fit, judged, rendered = X_turned, fit_turned, judged_turned, rendered_turned
                         reported_visible = self.visible
         elif self.status == LOST and judged and fit >= config.recover and self._colours_hold(obs, X_CO, X_CW):
