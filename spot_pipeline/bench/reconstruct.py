@@ -1,5 +1,7 @@
 """Reconstruct benchmark: task objects scanned, reconstructed and compared with the truth.
 
+The objects: every procedural task's and the YCB objects of the track benchmark, scanned through
+the phone (realism "phone": smoothed LiDAR edges, dark and shiny dropouts, video compression).
 Scenarios: ARKit-like drift (4 mm / 0.25°), strong drift (5 mm / 1°) with and without pose
 refinement, and scans without poses (structure from motion) in the plain folder format.
 """
@@ -15,6 +17,7 @@ import trimesh
 
 from spot_pipeline import runner
 from spot_pipeline.bench.meshes import scan_frame
+from spot_pipeline.bench.track import YCB_PAIRS
 from spot_pipeline.metrics import chamfer
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.tasks import TASKS
@@ -25,6 +28,7 @@ SCENARIOS = {
     "strong-drift-unrefined": {"drift_m": 0.005, "drift_deg": 1.0, "overrides": {"refine_poses": False}},
     "no-poses": {"drift_m": 0.0, "drift_deg": 0.0, "fmt": "folder", "tasks": ["mug-on-coaster"]},
 }
+REALISM = "phone"  # the scans as a phone records them (SynthConfig's default, stated here)
 
 
 def bench_reconstruct(scan_frames: int = 60, seed: int = 0, scenarios: list[str] | None = None) -> dict:
@@ -33,11 +37,14 @@ def bench_reconstruct(scan_frames: int = 60, seed: int = 0, scenarios: list[str]
     for scenario in scenarios or list(SCENARIOS):
         spec = dict(SCENARIOS[scenario])
         overrides = spec.pop("overrides", None)
-        tasks = spec.pop("tasks", list(TASKS))
+        tasks = spec.pop("tasks", [*TASKS, *YCB_PAIRS])
         for task in tasks:
             with tempfile.TemporaryDirectory() as tmp:
                 folder = Path(tmp)
-                generate(SynthConfig(task, demos=0, seed=seed, scan_frames=scan_frames, **spec), folder)
+                config = SynthConfig(
+                    task, demos=0, seed=seed, scan_frames=scan_frames, realism=REALISM, **spec
+                )
+                generate(config, folder)
                 if spec.get("fmt") == "folder":
                     for poses in folder.glob("**/poses.txt"):
                         poses.unlink()
@@ -46,6 +53,7 @@ def bench_reconstruct(scan_frames: int = 60, seed: int = 0, scenarios: list[str]
     return {
         "benchmark": "reconstruct",
         "scan_frames": scan_frames,
+        "realism": REALISM,
         "scenarios": SCENARIOS,
         "objects": results,
     }

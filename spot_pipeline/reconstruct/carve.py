@@ -65,14 +65,16 @@ def solid_sdf(
     footprint: np.ndarray,
     min_votes: int = 2,
     min_fraction: float = 0.1,
+    table_offset: float = 0.0,
 ) -> np.ndarray:
     """Signed distance (metres, negative inside) on the free-space grid.
 
     The fused TSDF where it is observed, +truncation where rays carved the space free. A voxel
     neither seen nor carved (inside the object, or in a corner no ray reached, such as the deep
     middle of a vase) takes the side of the nearest voxel that is known. Below `cut_height` the
-    object blurs into the table, so the layer above is extruded down to it. `footprint` (X, Y)
-    bool marks where the object may stand.
+    object blurs into the table, so the layer nearest it is extruded down to the table. `footprint` (X, Y)
+    bool marks where the object may stand. `table_offset` is the table-frame height of the
+    lattice's z = 0 layer (the grid lies in a frame shifted along the table normal).
     """
     trunc = space.tolerance
     sdf = np.where(space.is_free(min_votes, min_fraction), trunc, np.nan).astype(np.float32)
@@ -92,13 +94,26 @@ def solid_sdf(
     # What encloses no free space yet reads positive is a bubble of noise inside the object.
     solid = ndimage.binary_fill_holes(sdf < 0)
     sdf[solid & (sdf >= 0)] = -0.5 * space.pitch
-    z = (space.start[2] + np.arange(space.shape[2])) * space.pitch
-    cut = int(np.searchsorted(z, cut_height, side="right")) - 1  # the last layer at or below it
+    z = (space.start[2] + np.arange(space.shape[2])) * space.pitch + table_offset
+    # The layer nearest the cut: on a lattice straddling the table the one below it may lie within
+    # the table's depth noise (the footprint grows), the one above it over a thin part's top.
+    cut = int(np.argmin(np.where(z > 0, np.abs(z - cut_height), np.inf)))
     if cut > 0:
         sdf[:, :, :cut] = sdf[:, :, cut : cut + 1]
-    sdf = np.maximum(sdf, -z[None, None, :])  # the table: nothing below z = 0
+    _table_below(sdf, z)
     sdf[~footprint] = np.maximum(sdf[~footprint], trunc)
     return sdf
+
+
+def _table_below(sdf: np.ndarray, z: np.ndarray) -> None:
+    """Nothing below the table plane z = 0; the solid's base crosses zero on the plane itself."""
+    np.maximum(sdf, -z[None, None, :], out=sdf)
+    above = int(np.searchsorted(z, 0.0, side="left"))  # the first layer at or above the table
+    if 0 < above < len(z):
+        # The layer under the plane mirrors the one over it: marching cubes puts the zero
+        # crossing halfway between them, on the plane when the lattice straddles it evenly.
+        over = sdf[:, :, above]
+        sdf[:, :, above - 1] = np.where(over < 0, -over, sdf[:, :, above - 1])
 
 
 def marching_cubes(sdf: np.ndarray, start: np.ndarray, pitch: float) -> trimesh.Trimesh:

@@ -10,7 +10,7 @@ import trimesh
 from spot_pipeline import progress
 from spot_pipeline.camera import backproject
 from spot_pipeline.capture import Capture
-from spot_pipeline.geometry import invert, transform_points
+from spot_pipeline.geometry import invert, make_pose, transform_points
 from spot_pipeline.reconstruct.carve import FreeSpace, marching_cubes, paint, solid_sdf
 from spot_pipeline.reconstruct.fuse import clean_edges, extract_mesh, integrate, main_components, new_volume
 from spot_pipeline.reconstruct.isolate import ObjectRegion, footprint_raster, in_raster, region_mask
@@ -56,8 +56,10 @@ def fuse_object(
     voxel = config.voxel
     raster = footprint_raster(region, config.margin)
     X_TabW = invert(region.X_WTab)
-    low = np.r_[region.footprint.min(0) - config.margin, -2 * voxel]
-    high = np.r_[region.footprint.max(0) + config.margin, region.height + config.margin]
+    X_VTab = lattice_frame(voxel)
+    X_VW = X_VTab @ X_TabW
+    low = np.r_[region.footprint.min(0) - config.margin, -2 * voxel] + X_VTab[:3, 3]
+    high = np.r_[region.footprint.max(0) + config.margin, region.height + config.margin] + X_VTab[:3, 3]
     volume = new_volume(voxel)
     space = FreeSpace(low, high, voxel, config.trunc_voxels * voxel)
     points = [] if keep_points else None
@@ -68,20 +70,34 @@ def fuse_object(
                 points.append(np.zeros((0, 3)))
             continue
         X_TabC = X_TabW @ X_WC[frame.index]
+        X_VC = X_VW @ X_WC[frame.index]
         object_depth = _object_depth(frame, region, X_WC[frame.index], config, raster)
-        integrate(volume, object_depth, frame.rgb, frame.K, X_TabC, config.depth_max, config.trunc_voxels)
+        integrate(volume, object_depth, frame.rgb, frame.K, X_VC, config.depth_max, config.trunc_voxels)
         # Carving trusts more pixels than fusion does: the ones beside the silhouette carve the
         # space next to the object, and a flying pixel there only carves inside the TSDF's band.
         carving = (frame.confidence >= config.carve_min_confidence) & (frame.depth < config.depth_max)
-        space.add(np.where(carving, frame.depth, 0.0), frame.K, X_TabC)
+        space.add(np.where(carving, frame.depth, 0.0), frame.K, X_VC)
         if points is not None:
             points.append(transform_points(X_TabC, backproject(frame.K, object_depth)))
     grid_xy = space.centres.reshape(*space.shape, 3)[:, :, 0]
     footprint = in_raster(grid_xy.reshape(-1, 3), raster).reshape(space.shape[:2])
-    sdf = solid_sdf(volume, space, config.weight_threshold, config.cut_height, footprint)
-    surface = extract_mesh(volume, config.weight_threshold)
+    sdf = solid_sdf(
+        volume, space, config.weight_threshold, config.cut_height, footprint, table_offset=voxel / 2
+    )
+    X_TabV = invert(X_VTab)
+    surface = extract_mesh(volume, config.weight_threshold).apply_transform(X_TabV)
     mesh = main_components(marching_cubes(sdf, space.start, voxel)) if np.any(sdf < 0) else trimesh.Trimesh()
+    mesh.apply_transform(X_TabV)
     return Fused(paint(mesh, surface) if len(mesh.faces) else mesh, surface, points)
+
+
+def lattice_frame(voxel: float) -> np.ndarray:
+    """X_VTab: the table frame in the voxel grid's, whose layers straddle the table plane."""
+    # Open3d's voxel centres lie at multiples of the voxel; shifted half a voxel, layers lie half
+    # a voxel under and over the plane, and a thin part lying on the table (a plate's floor, a
+    # few millimetres up) has a voxel centre inside it. With a layer on the plane itself the
+    # first layer above sits a whole voxel up, and a part thinner than that vanishes.
+    return make_pose(t=[0.0, 0.0, -voxel / 2])
 
 
 def masked_points(
