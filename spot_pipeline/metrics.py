@@ -3,17 +3,32 @@
 from __future__ import annotations
 
 import numpy as np
+import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
 
 def chamfer(a: trimesh.Trimesh, b: trimesh.Trimesh, samples: int = 20000) -> tuple[float, float, float]:
-    """Symmetric mean Chamfer distance in metres, with its accuracy (a → b) and completeness (b → a)."""
+    """Symmetric mean Chamfer distance in metres, with its accuracy (a → b) and completeness (b → a).
+
+    Points sampled on each surface are measured to the other surface itself, not to its samples: the
+    distance between two sample sets has a floor set by their spacing (a 40 cm oven against itself
+    scores 3.4 mm with 20,000 samples), which would hide the errors of large objects."""
     pa = trimesh.sample.sample_surface(a, samples, seed=1)[0]
     pb = trimesh.sample.sample_surface(b, samples, seed=2)[0]
-    accuracy = float(cKDTree(pb).query(pa)[0].mean())
-    completeness = float(cKDTree(pa).query(pb)[0].mean())
+    accuracy = float(_distance_to_surface(b, pa).mean())
+    completeness = float(_distance_to_surface(a, pb).mean())
     return (accuracy + completeness) / 2, accuracy, completeness
+
+
+def _distance_to_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Unsigned distance (N,) from each point to the nearest point of the mesh's triangles."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
+    )
+    return scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
