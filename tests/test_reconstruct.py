@@ -88,7 +88,8 @@ def test_refinement_undoes_strong_odometry_drift(tmp_path):
     refined = _reconstruct(folder)["mug"]
     before, _ = _errors(folder, "mug", *unrefined[:2])
     after, _ = _errors(folder, "mug", *refined[:2])
-    assert after < 0.003 < before, (before, after)
+    # Refined, the mesh is within 2 mm of the truth, and the drift's error at least a third undone.
+    assert after < 0.002 and after < 0.67 * before, (before, after)
 
 
 def test_scan_without_poses_is_reconstructed_by_structure_from_motion(tmp_path):

@@ -23,6 +23,7 @@ from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.tracking.carry import let_go_index
 from spot_pipeline.tracking.config import TrackConfig, for_role
 from spot_pipeline.tracking.model import Observation, TrackedObject
+from spot_pipeline.tracking.reference import Reference
 from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register, standing_rotations
 from spot_pipeline.tracking.score import confidence
@@ -521,3 +522,42 @@ def test_a_colour_cast_does_not_keep_a_visible_handle_hidden():
     assert turned is not None and turn == 12
     assert turn_gain(obs, obj, hidden, turned) > 0
     assert add(turned[None], X_CO[None], obj.samples_O)[0] < 0.005
+
+
+def test_thresholds_are_shares_of_what_the_object_reaches_in_plain_view():
+    reference = Reference()
+    assert reference.share(0.7) == 0.7 and reference.share(0.5, "colour") == 0.5  # nothing seen yet
+    reference.note(0.9, 0.5, lambda: 0.2)  # mostly hidden: no reference
+    assert not reference.seen
+    reference.note(0.8, 0.95, lambda: 0.2)
+    reference.note(0.6, 1.0, lambda: 0.9)  # a worse fit (a drifting pose) never lowers the bar
+    assert reference.share(0.5) == pytest.approx(0.4) and reference.share(0.5, "colour") == pytest.approx(0.1)
+
+
+def test_an_object_whose_depth_fits_less_on_a_phone_is_taken_back():
+    """LiDAR noise caps a mug's depth fit below the absolute `recover` even at its true pose: after the
+    phone looked away, the tracker takes it back where it is seen again."""
+    cylinder = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=48)
+    cylinder.apply_translation([0.0, 0.0, 0.05])
+    mug = TrackedObject("mug", cylinder)
+    table = trimesh.creation.box((1.0, 1.0, 0.01))
+    table.apply_translation([0.0, 0.0, -0.005])
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    R_WC = Rotation.from_euler("x", -130, degrees=True).as_matrix()
+    X_WC = make_pose(R_WC, np.array([0.0, 0.0, 0.05]) - 0.5 * R_WC[:, 2])
+    away = make_pose(Rotation.from_euler("y", 80, degrees=True).as_matrix() @ R_WC, X_WC[:3, 3])
+    rng = np.random.default_rng(0)
+    statuses = []
+    for i in range(16):
+        camera = away if 5 <= i < 10 else X_WC
+        layers = np.stack([TrackedObject(n, m).render_in_image(K, np.linalg.inv(camera), (160, 120))
+                           for n, m in (("mug", cylinder), ("table", table))])  # fmt: skip
+        depth = np.where(layers > 0, layers, np.inf).min(axis=0)
+        depth = np.where(np.isfinite(depth), depth + rng.normal(0, 0.008, depth.shape), 0).astype(np.float32)
+        if i == 0:
+            tracker = ObjectTracker(mug, np.eye(4), TrackConfig(carry=None))
+            assert confidence(Observation(depth, K), mug, np.linalg.inv(X_WC))[0] < tracker.config.recover
+        step = tracker.step(Observation(depth, K), camera)
+        statuses.append(step.status)
+    assert statuses[5:10] == ["lost"] * 5 and statuses[-1] == "tracked", statuses
+    assert np.linalg.norm(step.X_WO[:3, 3]) < 0.005

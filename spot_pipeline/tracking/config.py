@@ -21,6 +21,8 @@ class TrackConfig:
             renders=2, iterations=3, window_px=(8, 6, 4, 2, 1, 1), max_points=250
         )
     )
+    # lose, recover and min_colour are for a perfect match: the tracker scales them by the best fit (and
+    # colour agreement) the object showed in plain view in the capture (reference.py).
     lose: float = 0.5  # confidence below this: the object is lost
     recover: float = 0.7  # confidence needed to take it back
     min_visible: float = 0.2  # share of the object's pixels that must be unoccluded to judge it

@@ -14,6 +14,7 @@ from spot_pipeline.tracking.carry import HandCarry, grip_points
 from spot_pipeline.tracking.config import TrackConfig
 from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.redetect import colour_candidates, colour_histogram
+from spot_pipeline.tracking.reference import Reference
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.register import register
 from spot_pipeline.tracking.score import confidence, score_poses
@@ -84,6 +85,7 @@ class ObjectTracker:
         self.last_frame: tuple[Observation, np.ndarray] | None = None  # (observation, X_WC)
         self.reported_visible = 1.0  # the unhidden share at the last reported pose
         self.framed = 1.0  # the share of the object's image box inside the picture, at the last pose
+        self.reference = Reference()  # lose, recover and min_colour are shares of what it reaches
 
     def _predict(self) -> np.ndarray:
         if len(self.history) < 2 or self.status == LOST:
@@ -142,15 +144,16 @@ class ObjectTracker:
             moved[:3, 3] += np.median(points, axis=0) - (X_CO[:3, :3] @ self.obj.centre_O + X_CO[:3, 3])
         return moved
 
-    def _colours_agree(self, obs: Observation, X_CO: np.ndarray) -> bool:
-        """Whether the posed mesh's colours match the image (depth alone is fooled by a table top)."""
+    def _colour(self, obs: Observation, X_CO: np.ndarray) -> float:
+        """Colour agreement of the posed mesh with the image (1 without colours, 0 behind the camera)."""
         box = self.obj.box(obs.K, X_CO)
         if box is None or obs.rgb is None or not self.obj.renderer.has_colour:
-            return box is not None
-        return (
-            float(score_poses(obs, self.obj, X_CO[None], square_box(box), 40).colour[0])
-            >= self.config.min_colour
-        )
+            return float(box is not None)
+        return float(score_poses(obs, self.obj, X_CO[None], square_box(box), 40).colour[0])
+
+    def _colours_agree(self, obs: Observation, X_CO: np.ndarray) -> bool:
+        """Whether the posed mesh's colours match the image (depth alone is fooled by a table top)."""
+        return self._colour(obs, X_CO) >= self.reference.share(self.config.min_colour, "colour")
 
     def _colours_hold(self, obs: Observation, X_CO: np.ndarray, X_CW: np.ndarray) -> bool:
         """Whether a tracked pose's colours agree with the image and it lies as flat as it did, when the
@@ -180,7 +183,8 @@ class ObjectTracker:
             fit, judged, _ = self._judge(obs, candidate, strict=True)
             if judged and fit > best_fit and self._colours_hold(obs, candidate, X_CW):
                 best, best_fit = candidate, fit
-        if best_fit < self.config.recover:
+        recover = self.reference.share(self.config.recover)
+        if best_fit < recover:
             masks = list(colour_candidates(obs, self.obj, self.colours)) if self.colours is not None else []
             found = redetect() if redetect is not None else None
             masks += [found] if found is not None and found.any() else []
@@ -199,15 +203,16 @@ class ObjectTracker:
                     fit, judged, _ = self._judge(obs, registered.X_CO, strict=True)
                     if judged and fit > best_fit:
                         best, best_fit = registered.X_CO, fit
-                if best_fit >= self.config.recover:
+                if best_fit >= recover:
                     break
-        if best is None or best_fit < self.config.recover:
+        if best is None or best_fit < recover:
             return None
         return refine(obs, self.obj, best, self.config.refine).X_CO
 
     def step(self, obs: Observation, X_WC: np.ndarray, redetect: Callable | None = None) -> TrackStep:
         """Track into the next frame; `redetect()` may return the object's mask when it is lost."""
         config = self.config
+        lose, recover = self.reference.share(config.lose), self.reference.share(config.recover)
         X_CW = invert(X_WC)
         carried, X_CO_hand = False, None
         if config.carry is not None and self.status == TRACKED:
@@ -255,13 +260,13 @@ class ObjectTracker:
         if (
             self.status == TRACKED
             and judged
-            and fit >= config.lose
+            and fit >= lose
             and jump <= config.max_jump_m
             and (self.visible < config.colour_visible or self._colours_hold(obs, X_CO, X_CW))
         ):
             status = TRACKED
             spin_due = config.spin_every and self.frames % config.spin_every == 0 and not self.obj.symmetric_z
-            if spin_due and fit >= config.recover:
+            if spin_due and fit >= recover:
                 turned, turn = best_spin(obs, self.obj, X_CO, self.obj.spin_axis)
                 # A turn is taken only when two checks in a row agree on it (a passing hand can fool one).
                 steps = 24
@@ -272,10 +277,10 @@ class ObjectTracker:
                     X_turned = refine(obs, self.obj, turned, config.refine).X_CO
                     fit_turned, judged_turned, rendered_turned = self._judge(obs, X_turned)
                     gain = turn_gain(obs, self.obj, X_CO, X_turned)  # refined, it must still explain more
-                    if judged_turned and fit_turned >= config.lose and gain > 0:
+                    if judged_turned and fit_turned >= lose and gain > 0:
                         X_CO, fit, judged, rendered = X_turned, fit_turned, judged_turned, rendered_turned
                         reported_visible = self.visible
-        elif self.status == LOST and judged and fit >= config.recover and self._colours_hold(obs, X_CO, X_CW):
+        elif self.status == LOST and judged and fit >= recover and self._colours_hold(obs, X_CO, X_CW):
             status = REINIT
         else:
             if self.status == TRACKED:
@@ -305,6 +310,8 @@ class ObjectTracker:
             fit, judged, rendered = self._judge(obs, X_CO)
             reported_visible = self.visible
         self.status = LOST if status == LOST else TRACKED
+        if status == TRACKED and judged:
+            self.reference.note(fit, reported_visible, lambda: self._colour(obs, X_CO))
         X_WO = X_WC @ X_CO
         self.reported_visible, self.last_frame = reported_visible, (obs, X_WC)
         if self.status == TRACKED:
@@ -387,7 +394,9 @@ class ObjectTracker:
         # let it go or, brought out, where it was most hidden; the frames since then were the hand
         # leaving, and are taken back.
         back = reach < carry.farthest[0] - config.back_m
-        out = self.visible > carry.least_visible + config.reemerge and fit < self.config.recover
+        out = self.visible > carry.least_visible + config.reemerge and fit < self.reference.share(
+            self.config.recover
+        )
         if back or out:
             self.carry = None
             X_WO, frame = carry.let_go() if back else carry.most_hidden
