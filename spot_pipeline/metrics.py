@@ -7,6 +7,8 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
+from spot_pipeline.render import raycasting_scene
+
 
 def chamfer(a: trimesh.Trimesh, b: trimesh.Trimesh, samples: int = 20000) -> tuple[float, float, float]:
     """Symmetric mean Chamfer distance in metres, with its accuracy (a → b) and completeness (b → a).
@@ -23,11 +25,7 @@ def chamfer(a: trimesh.Trimesh, b: trimesh.Trimesh, samples: int = 20000) -> tup
 
 def _distance_to_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     """Unsigned distance (N,) from each point to the nearest point of the mesh's triangles."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
-    )
+    scene = raycasting_scene(mesh.vertices, mesh.faces)
     return scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
 
 

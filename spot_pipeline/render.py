@@ -53,16 +53,21 @@ def square_box(box, scale: float = 1.0) -> tuple[float, float, float, float]:
     return cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2
 
 
+def raycasting_scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
+    """An open3d raycasting scene of one triangle mesh (vertices (V, 3), faces (F, 3))."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32))
+    )
+    return scene
+
+
 class MeshRenderer:
     """A mesh in its own frame O, built into a raycasting scene once and rendered at many poses."""
 
     def __init__(self, mesh: trimesh.Trimesh) -> None:
-        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene = raycasting_scene(mesh.vertices, mesh.faces)
         self.faces = np.asarray(mesh.faces, np.int64)
-        self.scene.add_triangles(
-            o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-            o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
-        )
         colours = getattr(mesh.visual, "vertex_colors", None)
         kind = getattr(mesh.visual, "kind", None)
         self.vertex_colours = (

@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from spot_pipeline.camera import project
 from spot_pipeline.geometry import make_pose, transform_points
+from spot_pipeline.render import raycasting_scene
 from spot_pipeline.segment.scene import Cluster
 
 HIST_BINS = (12, 4)
@@ -75,10 +76,9 @@ class Match:
 
 
 def _raycasting_scene(mesh: trimesh.Trimesh, base_z: float) -> o3d.t.geometry.RaycastingScene:
-    scene = o3d.t.geometry.RaycastingScene()
+    # In float32 before the shift, as the renderer's scene holds the vertices.
     vertices = np.asarray(mesh.vertices, np.float32) - np.float32([0.0, 0.0, base_z])
-    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-    return scene
+    return raycasting_scene(vertices, mesh.faces)
 
 
 def hue_sat_histogram(hue_sat: np.ndarray) -> np.ndarray:

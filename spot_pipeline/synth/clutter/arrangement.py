@@ -15,6 +15,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import make_pose
+from spot_pipeline.render import raycasting_scene
 from spot_pipeline.synth.clutter.config import ClutterConfig, minimum_objects
 from spot_pipeline.synth.clutter.world import CONTACT_M, LIFT, World
 from spot_pipeline.synth.distractors import DISTRACTORS
@@ -312,10 +313,7 @@ def mesh_gap(a: trimesh.Trimesh, b: trimesh.Trimesh, samples: int = 4000) -> tup
         points = points[np.all((points >= lo) & (points <= hi), axis=1)]
         if not len(points):
             continue
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(
-            o3d.core.Tensor(other.vertices.astype(np.float32)), o3d.core.Tensor(other.faces.astype(np.uint32))
-        )
+        scene = raycasting_scene(other.vertices, other.faces)
         signed = scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
         gap = min(gap, float(np.maximum(signed, 0).min()))  # open3d: negative inside
         depth = max(depth, float(-signed.min()))

@@ -7,6 +7,8 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
+from spot_pipeline.render import raycasting_scene
+
 FAR = 0.025  # beyond this from the surface the distance lattice keeps only a bound
 
 
@@ -21,11 +23,7 @@ class Surface:
         self.scene = None
         if mesh is None:
             return
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(
-            o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-            o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
-        )
+        self.scene = raycasting_scene(mesh.vertices, mesh.faces)
         # No point of the surface is farther than this from a vertex: a cheap bound on distance.
         self.vertices = cKDTree(mesh.vertices)
         self.vertex_gap = 0.58 * float(mesh.edges_unique_length.max())
