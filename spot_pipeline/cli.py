@@ -467,9 +467,9 @@ def bench(
 
         result = bench_segment()
     elif name == "track":
-        from spot_pipeline.bench.track import EASY, METHODS, TASK_SET, bench_track, table
+        from spot_pipeline.bench.track import METHODS, TASK_SET, bench_track, table
 
-        settings = ((realism, meshes),) + ((EASY,) if easy and (realism, meshes) != EASY else ())
+        settings = _bench_settings(realism, meshes, easy)
         chosen = tuple(methods.split(",")) if methods else METHODS
         unknown = [m for m in chosen if m not in METHODS]
         if unknown:
@@ -482,10 +482,9 @@ def bench(
     elif name == "export":
         from spot_pipeline.bench.export import bench_export
         from spot_pipeline.bench.export import table as export_table
-        from spot_pipeline.bench.track import EASY
 
         export_tasks = {"tasks": tuple(tasks.split(","))} if tasks else {}
-        settings = ((realism, meshes),) + ((EASY,) if easy and (realism, meshes) != EASY else ())
+        settings = _bench_settings(realism, meshes, easy)
         result = bench_export(demos, settings=settings, workdir=workdir, **export_tasks)
         Console(stderr=True).print(export_table(result))
     elif name == "predict":
@@ -498,11 +497,10 @@ def bench(
         result = bench_evaluate()
         Console(stderr=True).print((WORKDIR / "eval" / "results.md").read_text())
     else:
-        from spot_pipeline.bench.track import EASY
         from spot_pipeline.bench.train import bench_train
         from spot_pipeline.bench.train import table as train_table
 
-        settings = ((realism, meshes),) + ((EASY,) if easy and (realism, meshes) != EASY else ())
+        settings = _bench_settings(realism, meshes, easy)
         result = bench_train(workdir, settings=settings)
         Console(stderr=True).print(train_table(result))
     from spot_pipeline.bench.provenance import provenance
@@ -512,6 +510,13 @@ def bench(
     if out is not None:
         out.write_text(text + "\n")
     print(text)
+
+
+def _bench_settings(realism: str, meshes: str, easy: bool) -> tuple[tuple[str, str], ...]:
+    """The (realism, meshes) settings a benchmark runs: the chosen one, and the easy case beside it."""
+    from spot_pipeline.bench.track import EASY
+
+    return ((realism, meshes),) + ((EASY,) if easy and (realism, meshes) != EASY else ())
 
 
 def main() -> None:

@@ -160,7 +160,7 @@ def summarise(rows: list[dict]) -> list[dict]:
     out = []
     by_task = defaultdict(list)
     for r in rows:
-        by_task[r.get("realism", "?"), r.get("meshes", "?"), r["task"]].append(r)
+        by_task[r["realism"], r["meshes"], r["task"]].append(r)
     for (realism, meshes, task), group in by_task.items():
         out.append(
             {
@@ -201,9 +201,7 @@ def time_cold_run(folder: Path, demos: int, seed: int) -> dict:
 
 def table(result: dict) -> str:
     """The summary, each setting side by side per task, and the timing as Markdown."""
-    settings = [tuple(s) for s in result.get("settings", [])] or sorted(
-        {(r.get("realism", "?"), r.get("meshes", "?")) for r in result["summary"]}
-    )
+    settings = [tuple(s) for s in result["settings"]]
     names = " · ".join(f"{r}/{m}" for r, m in settings)
     lines = [
         f"ADD-S AUC of X_TS (on the frames where the source is seen, and on all); the largest grasp,\n"
@@ -211,7 +209,7 @@ def table(result: dict) -> str:
         "| task | episodes | ADD-S AUC (seen) | ADD-S AUC (all) | grasp Δ | release Δ | tilt Δ ° |",
         "|---|---|---|---|---|---|---|",
     ]
-    by_key = {(r.get("realism", "?"), r.get("meshes", "?"), r["task"]): r for r in result["summary"]}
+    by_key = {(r["realism"], r["meshes"], r["task"]): r for r in result["summary"]}
     for task in dict.fromkeys(r["task"] for r in result["summary"]):
         cells = [by_key.get((*s, task)) for s in settings]
 

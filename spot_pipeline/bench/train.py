@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from spot_pipeline import runner
 from spot_pipeline.bench.meshes import true_frames
 from spot_pipeline.bench.predict import predict_times_ms
-from spot_pipeline.bench.track import HEADLINE
+from spot_pipeline.bench.track import HEADLINE, setting_root
 from spot_pipeline.bench.train_data import BenchData, build
 from spot_pipeline.geometry import invert, rotation_distance
 from spot_pipeline.policy.data import Demo, Symmetry, read_dataset, read_symmetries
@@ -167,7 +167,7 @@ def bench_train(
     with tempfile.TemporaryDirectory() as tmp:
         for realism, meshes in settings:
             name = f"{realism}/{meshes}"
-            root = Path(workdir or tmp) / f"{realism}-{meshes}"
+            root = setting_root(Path(workdir or tmp), realism, meshes, demos, seed)
             data = build(root, demos, seed, tasks=tasks, realism=realism, meshes=meshes)
             one = _train_and_score(data, train_demos, config, multi_task_steps, rollout_seeds)
             rows = [{"realism": realism, "meshes": meshes, **r} for r in one["rows"]]

@@ -7,9 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from spot_pipeline import runner
-from spot_pipeline.bench.track import synth_config
+from spot_pipeline.bench.track import generate_once, synth_config
 from spot_pipeline.cache import OUTPUT_DIR
-from spot_pipeline.synth.generate import generate
 from spot_pipeline.synth.tasks import TASKS
 
 TRACKERS = ("render-compare", "point-tracking")
@@ -39,8 +38,7 @@ def build(
     out = []
     for task in tasks:
         folder = Path(workdir) / task
-        if not (folder / "spot.yaml").is_file():
-            generate(synth_config(task, demos, seed, realism, meshes, fps=fps), folder)
+        generate_once(synth_config(task, demos, seed, realism, meshes, fps=fps), folder)
         datasets = {}
         for tracker in trackers:
             plan = runner.make_plan(folder, overrides={"track": {"method": tracker}}, until="export")
