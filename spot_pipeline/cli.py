@@ -42,6 +42,17 @@ def _stage_modules() -> list[str] | None:
     return [m.strip() for m in value.split(",") if m.strip()] if value else None
 
 
+def _task_list(text: str) -> tuple[str, ...]:
+    """Comma-separated tasks, where a YCB pair keeps its own comma (ycb:SOURCE,TARGET)."""
+    tasks: list[str] = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        if tasks and tasks[-1].startswith("ycb:") and "," not in tasks[-1]:
+            tasks[-1] += "," + part
+        else:
+            tasks.append(part)
+    return tuple(tasks)
+
+
 def _plan(
     folder: Path, cache: Path | None, set_: list[str] | None = None, until: str | None = None
 ) -> runner.Plan:
@@ -476,14 +487,14 @@ def bench(
             raise InputError(
                 None, f"--methods {methods}: unknown {', '.join(unknown)} (known: {', '.join(METHODS)})"
             )
-        task_list = tuple(tasks.split(",")) if tasks else TASK_SET
+        task_list = _task_list(tasks) if tasks else TASK_SET
         result = bench_track(demos, methods=chosen, tasks=task_list, settings=settings, workdir=workdir)
         Console(stderr=True).print(table(result))
     elif name == "export":
         from spot_pipeline.bench.export import bench_export
         from spot_pipeline.bench.export import table as export_table
 
-        export_tasks = {"tasks": tuple(tasks.split(","))} if tasks else {}
+        export_tasks = {"tasks": _task_list(tasks)} if tasks else {}
         settings = _bench_settings(realism, meshes, easy)
         result = bench_export(demos, settings=settings, workdir=workdir, **export_tasks)
         Console(stderr=True).print(export_table(result))

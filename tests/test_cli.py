@@ -181,3 +181,13 @@ def test_synth_bad_arguments(args, expected, engine_env, tmp_path):
     result = spot(*args, env=engine_env, check=False)
     assert result.returncode == 2
     assert expected in error_line(result)
+
+
+def test_task_lists_keep_a_ycb_pair_whole():
+    from spot_pipeline.cli import _task_list
+
+    assert _task_list("mug-on-coaster, ycb:025_mug,029_plate,pour-water") == (
+        "mug-on-coaster",
+        "ycb:025_mug,029_plate",
+        "pour-water",
+    )

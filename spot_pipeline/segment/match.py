@@ -215,11 +215,15 @@ def assign(
     )
     total, combo = options[0]
     chosen = {n: (c, matches[(c, n)]) for c, n in zip(combo, names, strict=True)}
-    # A different reading puts some object elsewhere; two pieces of one object are the same reading.
+    # A different reading puts some object elsewhere: on other clusters, and at another place. Two
+    # pieces of one object are the same reading, and so are two unions sharing a piece (a large
+    # object split by depth edges registers a little differently on each).
+    def elsewhere(c: int, n: str) -> bool:
+        shared = candidates[c][0] & candidates[chosen[n][0]][0]
+        return not shared and _apart(matches[(c, n)], chosen[n][1])
+
     rivals = [
-        cost
-        for cost, other in options[1:]
-        if any(_apart(matches[(c, n)], chosen[n][1]) for c, n in zip(other, names, strict=True))
+        cost for cost, other in options[1:] if any(elsewhere(c, n) for c, n in zip(other, names, strict=True))
     ]
     worst = max(chosen.values(), key=lambda cm: cm[1].cost)
     if worst[1].cost > max_cost:
