@@ -16,7 +16,7 @@ from spot_pipeline.errors import InputError
 from spot_pipeline.metrics import mask_iou
 from spot_pipeline.segment import plugins
 from spot_pipeline.segment.detect import detect_auto, detect_prompted, redetect
-from spot_pipeline.segment.match import ObjectTemplate
+from spot_pipeline.segment.match import ObjectTemplate, hue_sat_histogram
 from spot_pipeline.synth.generate import SynthConfig, generate
 
 SOURCE, TARGET, HAND = 2, 3, 4
@@ -123,3 +123,16 @@ def test_plugin_detectors_are_found_by_entry_point(demo_folder, monkeypatch):
     assert all(o.error is None for o in outcomes), [str(o.error) for o in outcomes]
     report = json.loads((demo_folder / "spot-out" / "demo_001" / "detections.json").read_text())
     assert report["source"]["method"] == "boxes"
+
+
+def test_a_small_colour_shift_keeps_most_of_the_histogram_overlap():
+    """A white-balance drift moves an object's hue by a few degrees; across a bin edge the overlap must
+    drop a little, not to nothing, and a different colour must still be far."""
+    rng = np.random.default_rng(0)
+    hue = rng.normal(74.0, 1.5, 2000)  # OpenCV hue (0–179), just below a bin edge
+    sat = rng.normal(180.0, 5.0, 2000)
+    seen = hue_sat_histogram(np.c_[hue, sat])
+    shifted = hue_sat_histogram(np.c_[hue + 5.0, sat + 15.0])  # 10° of hue and 6% of saturation
+    other = hue_sat_histogram(np.c_[hue + 45.0, sat])  # 90° away
+    assert np.minimum(seen, shifted).sum() > 0.5
+    assert np.minimum(seen, other).sum() < 0.05

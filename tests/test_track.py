@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from spot_pipeline import runner
 from spot_pipeline.capture import Capture
-from spot_pipeline.geometry import make_pose, pose_from_quat
+from spot_pipeline.geometry import invert, make_pose, pose_from_quat
 from spot_pipeline.metrics import add, add_s, auc, mask_iou
 from spot_pipeline.render import MeshRenderer, crop_intrinsics, square_box
 from spot_pipeline.synth.generate import SynthConfig, generate
@@ -561,3 +561,21 @@ def test_an_object_whose_depth_fits_less_on_a_phone_is_taken_back():
         statuses.append(step.status)
     assert statuses[5:10] == ["lost"] * 5 and statuses[-1] == "tracked", statuses
     assert np.linalg.norm(step.X_WO[:3, 3]) < 0.005
+
+
+def test_a_flat_object_whose_colours_a_scan_got_wrong_is_tracked_from_the_first_frame():
+    """A scanned mesh's colours (baked light, another white balance) can agree with the image far below
+    min_colour even at the right pose; what the object shows in its first frame sets the bar."""
+    disc = trimesh.creation.cylinder(radius=0.05, height=0.004, sections=48)
+    disc.visual.vertex_colors = [170, 60, 40, 255]
+    obj = TrackedObject("coaster", disc)
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    X_CW = make_pose(cv2.Rodrigues(np.array([-3 * np.pi / 4, 0, 0]))[0], [0.0, 0.0, 0.5])
+    depth = obj.render_in_image(K, X_CW, (160, 120))
+    rgb = np.where((depth > 0)[..., None], [150, 110, 50], [110, 100, 90]).astype(np.uint8)
+    obs = Observation(depth, K, rgb)
+    tracker = ObjectTracker(obj, np.eye(4), TrackConfig(carry=None, hold_colours=True))
+    assert tracker._colour(obs, X_CW) < TrackConfig().min_colour
+    steps = [tracker.step(obs, invert(X_CW)) for _ in range(3)]
+    assert [s.status for s in steps] == ["tracked"] * 3
+    assert np.linalg.norm(steps[-1].X_WO[:3, 3]) < 0.002

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 import trimesh
+from scipy.ndimage import gaussian_filter
 from scipy.spatial import cKDTree
 
 from spot_pipeline.camera import project
@@ -22,8 +23,14 @@ from spot_pipeline.geometry import make_pose, transform_points
 from spot_pipeline.render import raycasting_scene
 from spot_pipeline.segment.scene import Cluster
 
-HIST_BINS = (12, 4)
+HIST_BINS = (24, 8)
+# A white-balance drift or a scan's baked light moves an object's hue and saturation by a bin or two
+# between its mesh and a frame: the histograms are blurred by about that much, so that a small shift
+# lowers their overlap a little, not to nothing as it does across a hard bin edge.
+HUE_BLUR_DEG = 15.0
+SAT_BLUR = 0.1  # of full saturation
 MIN_COVERAGE = 0.3  # of the posed mesh's visible surface that measured points must cover
+BESIDE_WEIGHT = 0.5  # the cost of a cluster's share that lies beside the posed mesh, unexplained
 
 
 @dataclass
@@ -38,7 +45,7 @@ class ObjectTemplate:
     tree: cKDTree
     height: float
     radius: float  # of its footprint around the centre of its bounds
-    hue_sat: np.ndarray  # (12, 4) normalised histogram
+    hue_sat: np.ndarray  # (24, 8) normalised histogram
     scene: o3d.t.geometry.RaycastingScene  # of the samples' frame (base on z = 0)
 
     @classmethod
@@ -82,9 +89,11 @@ def _raycasting_scene(mesh: trimesh.Trimesh, base_z: float) -> o3d.t.geometry.Ra
 
 
 def hue_sat_histogram(hue_sat: np.ndarray) -> np.ndarray:
-    """Normalised 2-D histogram (12 hue × 4 saturation bins) of HSV hue (0–179) and saturation."""
+    """Normalised, blurred 2-D histogram (24 hue × 8 saturation bins) of HSV hue (0–179) and saturation."""
     hist, _, _ = np.histogram2d(hue_sat[:, 0], hue_sat[:, 1], bins=HIST_BINS, range=((0, 180), (0, 256)))
-    return hist / max(hist.sum(), 1.0)
+    sigma = (HUE_BLUR_DEG / 360.0 * HIST_BINS[0], SAT_BLUR * HIST_BINS[1])
+    hist = gaussian_filter(hist, sigma, mode=("wrap", "nearest"))  # hue is an angle
+    return hist / max(hist.sum(), 1e-12)
 
 
 def register(cluster: Cluster, template: ObjectTemplate, yaws: int = 12) -> Match:
@@ -114,10 +123,18 @@ def register(cluster: Cluster, template: ObjectTemplate, yaws: int = 12) -> Matc
     points_O = (points - X_TabO_base[:3, 3]) @ X_TabO_base[:3, :3]
     distance, _ = template.tree.query(points_O)
     inliers = distance < inlier_distance
-    # Points in front of the posed mesh (a hand holding it) hide it; they are not a misfit.
+    # Points in front of the posed mesh (a hand holding it) hide it, and points beside it (their ray
+    # misses it: the hand again, or a neighbour it touches) are something else in the cluster; neither
+    # is a misfit of the mesh. But what lies beside is left unexplained, and a small mesh fitted to a
+    # piece of a larger object (one face of a box) leaves much of it so: that counts, at half weight,
+    # as a hand does leave some.
     eye_O = (cluster.eye_Tab - X_TabO_base[:3, 3]) @ X_TabO_base[:3, :3]
-    hiding = ~inliers & _in_front(template, eye_O, points_O, inlier_distance)
+    t_hit = _ray_hits(template, eye_O, points_O)
+    length = np.linalg.norm(points_O - eye_O, axis=1)
+    beside = ~inliers & ~np.isfinite(t_hit)
+    hiding = ~inliers & (t_hit > length + inlier_distance)
     fit = float(inliers.sum() / max(len(points) - hiding.sum(), 1))
+    unexplained = float(beside.mean())
     X_CO = cluster.X_CTab @ X_TabO_base
     coverage = _coverage(template, eye_O, points_O, 2 * inlier_distance, (cluster.K, X_CO, cluster.size))
     height = float(np.percentile(points[inliers, 2], 98)) if inliers.sum() > 10 else 0.0
@@ -126,19 +143,18 @@ def register(cluster: Cluster, template: ObjectTemplate, yaws: int = 12) -> Matc
     # Excusing hidden points must not let a mesh hide inside another object: most of what it
     # should show has to be there.
     hidden = 1.0 if coverage < MIN_COVERAGE else 0.0
-    cost = (1.0 - fit) + size_error + 0.5 * colour + hidden
+    cost = (1.0 - fit) + size_error + 0.5 * colour + hidden + BESIDE_WEIGHT * unexplained
     # The mesh frame sits base_z below its base: put that base on the table.
     X_TabO = X_TabO_base @ make_pose(t=[0.0, 0.0, -template.base_z])
     return Match(X_TabO, inliers, fit, cost)
 
 
-def _in_front(template: ObjectTemplate, eye: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
-    """Which points (base frame) lie between the eye and the mesh's surface along their ray."""
+def _ray_hits(template: ObjectTemplate, eye: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """How far from the eye the ray through each point (base frame) meets the mesh (inf: it misses)."""
     offset = points - eye
     length = np.linalg.norm(offset, axis=1)
     rays = np.c_[np.broadcast_to(eye, points.shape), offset / length[:, None]].astype(np.float32)
-    t_hit = template.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    return t_hit > length + margin
+    return template.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
 
 
 def _coverage(template: ObjectTemplate, eye: np.ndarray, points: np.ndarray, reach: float, camera) -> float:
@@ -215,6 +231,7 @@ def assign(
     )
     total, combo = options[0]
     chosen = {n: (c, matches[(c, n)]) for c, n in zip(combo, names, strict=True)}
+
     # A different reading puts some object elsewhere: on other clusters, and at another place. Two
     # pieces of one object are the same reading, and so are two unions sharing a piece (a large
     # object split by depth edges registers a little differently on each).

@@ -246,6 +246,10 @@ class ObjectTracker:
             else:
                 self.visible = visible
         self.frames += 1
+        if self.frames == 1 and judged:
+            # The first frame is the one the object was segmented and registered in: what it shows
+            # there is what this object looks like in this capture, before any check asks for more.
+            self.reference.note(fit, self.visible, lambda: self._colour(obs, X_CO))
         centre = self.obj.centre_O
         jump = np.linalg.norm((X_CO[:3, :3] - X_CO_pred[:3, :3]) @ centre + X_CO[:3, 3] - X_CO_pred[:3, 3])
         if config.hold_colours and judged and self.visible < config.colour_visible and jump > config.still_m:
