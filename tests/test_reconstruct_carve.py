@@ -53,3 +53,25 @@ def test_a_disc_thinner_than_a_voxel_on_the_table_is_kept():
     assert abs(mesh.bounds[0, 2]) < 0.0005, mesh.bounds  # the base on the table plane
     assert abs(mesh.bounds[1, 2] - thickness) < 0.0015, mesh.bounds
     assert np.all(np.abs(mesh.extents[:2] - 2 * radius) < 0.006), mesh.extents
+
+
+def test_a_table_seen_obliquely_fuses_on_its_plane():
+    # Open3d truncates projected pixel coordinates; unless integrate() rounds them, a table seen
+    # at 35 degrees fuses about a millimetre low, under a plate's floor a few millimetres thick.
+    volume = new_volume(VOXEL)
+    for azimuth in np.radians(np.arange(0, 360, 30)):
+        elevation = np.radians(35)
+        eye = 0.35 * np.array(
+            [np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)]
+        )
+        X_TabC = look_at(eye, np.zeros(3), np.array([0, 0, 1.0]))
+        depth = _depth_of_disc(X_TabC, 0.0, 0.0)
+        integrate(volume, depth, np.full((192, 256, 3), 128, np.uint8), K, X_TabC, 2.0, 2.5)
+    coords, flat = volume.voxel_coordinates_and_flattened_indices()
+    coords = coords.numpy()
+    tsdf = volume.attribute("tsdf").reshape((-1,)).numpy()[flat.numpy()]
+    column = np.all(np.abs(coords[:, :2]) < VOXEL / 2, axis=1) & (np.abs(coords[:, 2]) < 1.5 * VOXEL)
+    z, value = coords[column, 2], tsdf[column]
+    below, above = value[np.argmin(z)], value[np.argmax(z)]  # the voxels at -VOXEL and +VOXEL
+    crossing = -VOXEL + 2 * VOXEL * below / (below - above)
+    assert abs(crossing) < 0.0002, crossing

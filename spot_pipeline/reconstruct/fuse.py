@@ -49,7 +49,11 @@ def integrate(
         return  # nothing of the object in view
     depth_image = o3d.t.geometry.Image(np.ascontiguousarray(depth[:, :, None], dtype=np.float32))
     color_image = o3d.t.geometry.Image(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0)
-    intrinsic = o3c.Tensor(K, o3c.float64)
+    # Open3d truncates a voxel's projected pixel coordinates to integers: with pixel centres at
+    # integers that reads the pixel half a pixel up and left, and every oblique surface fuses
+    # that much off (a table seen at 40 degrees a millimetre low, a plate's floor under it).
+    # Half a pixel on the principal point makes the truncation a rounding.
+    intrinsic = o3c.Tensor(K + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]), o3c.float64)
     extrinsic = o3c.Tensor(invert(X_VC), o3c.float64)
     try:
         blocks = volume.compute_unique_block_coordinates(
