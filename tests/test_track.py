@@ -26,7 +26,7 @@ from spot_pipeline.tracking.model import Observation, TrackedObject
 from spot_pipeline.tracking.reference import Reference
 from spot_pipeline.tracking.refine import refine
 from spot_pipeline.tracking.register import RegisterConfig, _best_flip, _masked, register, standing_rotations
-from spot_pipeline.tracking.score import confidence
+from spot_pipeline.tracking.score import confidence, score_poses
 from spot_pipeline.tracking.spin import best_spin, spun, turn_gain
 from spot_pipeline.tracking.tracker import ObjectTracker
 from stages.track import POSE_COLUMNS, load_masks
@@ -564,10 +564,11 @@ def test_an_object_whose_depth_fits_less_on_a_phone_is_taken_back():
 
 
 def test_a_flat_object_whose_colours_a_scan_got_wrong_is_tracked_from_the_first_frame():
-    """A scanned mesh's colours (baked light, another white balance) can agree with the image far below
-    min_colour even at the right pose; what the object shows in its first frame sets the bar."""
+    """A scanned mesh's colours (baked light, highlights) can agree with the image far below min_colour
+    even at the right pose; what the object shows in its first frame sets the bar."""
     disc = trimesh.creation.cylinder(radius=0.05, height=0.004, sections=48)
-    disc.visual.vertex_colors = [170, 60, 40, 255]
+    # Half of it baked in another light than the image shows, beyond what a white balance explains.
+    disc.visual.vertex_colors = np.where(disc.vertices[:, :1] > 0, [170, 60, 40, 255], [60, 120, 170, 255])
     obj = TrackedObject("coaster", disc)
     K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
     X_CW = make_pose(cv2.Rodrigues(np.array([-3 * np.pi / 4, 0, 0]))[0], [0.0, 0.0, 0.5])
@@ -579,3 +580,22 @@ def test_a_flat_object_whose_colours_a_scan_got_wrong_is_tracked_from_the_first_
     steps = [tracker.step(obs, invert(X_CW)) for _ in range(3)]
     assert [s.status for s in steps] == ["tracked"] * 3
     assert np.linalg.norm(steps[-1].X_WO[:3, 3]) < 0.002
+
+
+def test_a_white_balance_cast_keeps_colours_agreeing_but_another_colour_does_not():
+    """The phone's white balance drifts from the scan's: a cast over the whole object leaves its colours
+    agreeing, while an object of another colour at the same place still disagrees."""
+    box = trimesh.creation.box(extents=(0.08, 0.06, 0.1))
+    box.visual.vertex_colors = np.where(box.vertices[:, :1] > 0, [170, 60, 40, 255], [200, 190, 60, 255])
+    obj = TrackedObject("box", box)
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    X_CO = make_pose(Rotation.from_euler("xy", [-40, 30], degrees=True).as_matrix(), [0.0, 0.0, 0.5])
+    rendered = obj.renderer.render(K, X_CO[None], (160, 120), colours=True)
+    depth, seen = rendered.depth[0], rendered.depth[0] > 0
+    cast = np.clip(rendered.colour[0] * 255 * [0.8, 1.0, 1.25], 0, 255)
+    other = np.where(seen[..., None], [60, 150, 200], 0)
+    box_px = (0.0, 0.0, 160.0, 120.0)
+    for rgb, low, high in ((cast, 0.9, 1.0), (other, 0.0, 0.2)):
+        obs = Observation(depth, K, rgb.astype(np.uint8))
+        colour = score_poses(obs, obj, X_CO[None], box_px, 64).colour[0]
+        assert low <= colour <= high

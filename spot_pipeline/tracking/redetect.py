@@ -26,6 +26,23 @@ def colour_histogram(obj: TrackedObject) -> np.ndarray | None:
     return hist / hist.sum()
 
 
+def _histogram(hs: np.ndarray) -> np.ndarray:
+    hist, _, _ = np.histogram2d(hs[:, 0], hs[:, 1], bins=BINS, range=((0, 180), (0, 256)))
+    hist = cv2.GaussianBlur(hist.astype(np.float32), (0, 0), 1.5, borderType=cv2.BORDER_REPLICATE)
+    return hist / max(float(hist.sum()), 1e-9)
+
+
+def foreground_posterior(rgb_uint8: np.ndarray, foreground: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """Per pixel of an image (H, W, 3), how likely its colour belongs to the foreground pixels' colours
+    rather than the background pixels' (hue-saturation histograms of each), in [0, 1] (H, W)."""
+    hs = _hue_saturation(rgb_uint8)
+    fg, bg = _histogram(hs[foreground.ravel()]), _histogram(hs[background.ravel()])
+    hi = np.minimum((hs[:, 0].astype(int) * BINS[0]) // 180, BINS[0] - 1)
+    si = np.minimum((hs[:, 1].astype(int) * BINS[1]) // 256, BINS[1] - 1)
+    p_fg, p_bg = fg[hi, si], bg[hi, si]
+    return (p_fg / np.maximum(p_fg + p_bg, 1e-9)).reshape(foreground.shape)
+
+
 def colour_candidates(
     obs: Observation, obj: TrackedObject, model_hist: np.ndarray, count: int = 2
 ) -> list[np.ndarray]:

@@ -11,12 +11,28 @@ from spot_pipeline.tracking.model import Observation, TrackedObject, hidden_by
 
 OCCLUSION_M = 0.02  # observed this far in front of the model: something else is in front (a hand)
 INLIER_M = 0.012  # observed within this of the model: the model explains the pixel
+WHITE_BALANCE_RANGE = (2 / 3, 3 / 2)  # how far a channel's gain may move relative to the others
 
 
 def chromaticity(rgb: np.ndarray) -> np.ndarray:
     """Colour with the brightness divided out (…, 3), so shading matters less than hue."""
     rgb = np.asarray(rgb, np.float32)
     return rgb / (rgb.sum(axis=-1, keepdims=True) + 1e-3)
+
+
+def balanced(colour_r: np.ndarray, rgb_o: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Renders' colours (B, H, W, 3) with each render's channels scaled towards the observation's over
+    the pixels it explains: a scan keeps the white balance of its own video and the phone's drifts, a
+    cast over the whole object that no pose explains better than another. The scaling is bounded by
+    what a white balance does (WHITE_BALANCE_RANGE), so that it cannot turn a red mesh green."""
+    out = colour_r.copy()
+    low, high = WHITE_BALANCE_RANGE
+    for b in range(len(colour_r)):
+        if seen[b].sum() < 8:
+            continue
+        gain = np.median(rgb_o[seen[b]], axis=0) / np.maximum(np.median(colour_r[b][seen[b]], axis=0), 1e-3)
+        out[b] *= np.clip(gain / max(float(np.exp(np.log(np.maximum(gain, 1e-6)).mean())), 1e-6), low, high)
+    return out
 
 
 @dataclass
@@ -79,7 +95,9 @@ def compare(
     else:
         silhouette = np.ones(len(depth_r))
     if colour_r is not None and rgb_o is not None:
-        error = np.abs(chromaticity(colour_r) - chromaticity(rgb_o / 255.0)[None]).sum(axis=-1)
+        observed = rgb_o / 255.0
+        balanced_r = balanced(colour_r, observed, seen)
+        error = np.abs(chromaticity(balanced_r) - chromaticity(observed)[None]).sum(axis=-1)
         agree = np.where(seen, 1.0 - np.minimum(error / 0.15, 1.0), 0.0).sum(axis=(1, 2))
         colour = agree / np.maximum(n_seen, 1)
     else:

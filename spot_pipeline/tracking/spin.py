@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.render import crop_intrinsics, square_box
 from spot_pipeline.tracking.model import Axis, Observation, TrackedObject
+from spot_pipeline.tracking.redetect import foreground_posterior
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.score import chromaticity, sample_crop
 
@@ -24,9 +26,16 @@ def spun(X_CO: np.ndarray, axis: Axis, angles: np.ndarray) -> np.ndarray:
 
 DEPTH_AGREE_M = 0.012  # observed within this of a turn's render: that turn puts the object there
 BEHIND_M = 0.03  # observed this far behind a turn's render: background where the turn claims object
+OCCLUDED_M = 0.02  # observed this far in front of every turn's render: something else hides the object
 COARSE_CELLS, FINE_CELLS = 40, 64  # crop resolutions of the first scoring of every turn and the finer one
 # A pixel's chromaticity may differ from the mesh's by this much more than the view's typical difference.
 COLOUR_TOLERANCE = 0.12
+# A turn whose silhouette is this much likelier than the pose's, on the pixels where the two differ (by
+# the colours of the object and of what is round it), explains the view better: a thin handle's depth
+# is smoothed into the table behind it, but its colour is not.
+REGION_GAIN = 0.3
+MIN_DIFFERING = 0.02  # of the pose's rendered pixels: fewer differing, and the turns look the same
+DEPTH_SLACK = 0.02  # on the fine score, a turn chosen by its silhouette may fit the depth this much worse
 
 
 def _colour_agrees(rendered: np.ndarray, observed: np.ndarray, at_depth: np.ndarray) -> np.ndarray:
@@ -86,13 +95,54 @@ def best_spin(
     # A body of revolution turned in place needs no refit to be scored.
     first = _scores(obs, obj, candidates, box, COARSE_CELLS)
     order = [0] + [int(k) for k in np.argsort(-first) if k != 0][:finalists]
+    # A turn that shows a thin part where the image does may fit the depth no better than others: the
+    # turns whose silhouettes are likelier than the pose's join the finalists.
+    gains = _silhouette_gains(obs, obj, candidates, box, COARSE_CELLS)
+    order += [int(k) for k in np.argsort(-gains) if k not in order and gains[k] > 0][:finalists]
     full = refine_config or RefineConfig(renders=2, iterations=3, window_px=(3, 2, 1))
     final = np.stack([candidates[0]] + [refine(obs, obj, candidates[k], full).X_CO for k in order[1:]])
     second = _scores(obs, obj, final, box, FINE_CELLS)
     winner = int(np.argmax(second))
-    if winner == 0 or second[winner] < second[0] + margin:
+    if winner != 0 and second[winner] >= second[0] + margin:
+        return final[winner], order[winner]
+    gains = _silhouette_gains(obs, obj, final, box, FINE_CELLS)
+    gains[second < second[0] - DEPTH_SLACK] = -np.inf
+    winner = int(np.argmax(gains))
+    if winner == 0 or gains[winner] < REGION_GAIN:
         return None, 0
     return final[winner], order[winner]
+
+
+def _silhouette_gains(
+    obs: Observation, obj: TrackedObject, candidates: np.ndarray, box, cells: int
+) -> np.ndarray:
+    """Per turned pose (B,), how much likelier its silhouette is than the first pose's on the pixels where
+    the two differ, by the colours of the object (where the first pose's render agrees with the depth)
+    and of the background round the turns: 1 when every differing pixel says so, -1 when none does.
+
+    Pixels where something nearer hides both (a hand round the handle) say nothing and are left out; a
+    turn differing on too few pixels gets 0.
+    """
+    gains = np.zeros(len(candidates))
+    if obs.rgb is None:
+        return gains
+    K_crop = crop_intrinsics(obs.K, box, (cells, cells))
+    depth_r = obj.renderer.render(K_crop, candidates, (cells, cells)).depth  # (B, H, W)
+    depth_o = sample_crop(obs.depth, box, cells)
+    covered = depth_r > 0
+    object_seen = covered[0] & (np.abs(depth_o - depth_r[0]) < DEPTH_AGREE_M)
+    background = ~cv2.dilate(covered.any(axis=0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    if object_seen.sum() < 20 or background.sum() < 20:
+        return gains
+    likely = foreground_posterior(sample_crop(obs.rgb, box, cells), object_seen, background)
+    agree = np.where(covered, likely[None], 1.0 - likely[None])  # (B, H, W)
+    nearest = np.where(covered, depth_r, np.inf).min(axis=0)
+    hidden = (depth_o > 0) & (depth_o < nearest - OCCLUDED_M)
+    for k in range(1, len(candidates)):
+        differ = (covered[k] ^ covered[0]) & ~hidden
+        if differ.sum() >= MIN_DIFFERING * covered[0].sum():
+            gains[k] = float((agree[k] - agree[0])[differ].mean())
+    return gains
 
 
 def turn_gain(obs: Observation, obj: TrackedObject, X_CO: np.ndarray, X_turned: np.ndarray) -> float:
