@@ -12,6 +12,7 @@ from spot_pipeline.tracking.model import Observation, TrackedObject, hidden_by
 OCCLUSION_M = 0.02  # observed this far in front of the model: something else is in front (a hand)
 INLIER_M = 0.012  # observed within this of the model: the model explains the pixel
 WHITE_BALANCE_RANGE = (2 / 3, 3 / 2)  # how far a channel's gain may move relative to the others
+DARK = 0.1  # a pixel whose channels sum below this has too little light to tell its colour's cast
 
 
 def chromaticity(rgb: np.ndarray) -> np.ndarray:
@@ -21,17 +22,24 @@ def chromaticity(rgb: np.ndarray) -> np.ndarray:
 
 
 def balanced(colour_r: np.ndarray, rgb_o: np.ndarray, seen: np.ndarray) -> np.ndarray:
-    """Renders' colours (B, H, W, 3) with each render's channels scaled towards the observation's over
-    the pixels it explains: a scan keeps the white balance of its own video and the phone's drifts, a
-    cast over the whole object that no pose explains better than another. The scaling is bounded by
-    what a white balance does (WHITE_BALANCE_RANGE), so that it cannot turn a red mesh green."""
+    """Renders' colours (B, H, W, 3) with each render's channels scaled by the colour cast between it and
+    the observation (H, W, 3) over the pixels it explains (B, H, W): a scan keeps the white balance of its
+    own video and the phone's drifts, a cast over the whole object that no pose explains better than
+    another.
+
+    The cast is the median over pixels of each pixel's log ratio of observed to rendered colour with its
+    mean over the channels taken out: shading scales a pixel's three channels alike, a cast does not,
+    and a median of whole channels would mix the pixels of a label's different colours. It is bounded
+    by what a white balance does (WHITE_BALANCE_RANGE), so that it cannot turn a red mesh green.
+    """
     out = colour_r.copy()
-    low, high = WHITE_BALANCE_RANGE
-    for b in range(len(colour_r)):
-        if seen[b].sum() < 8:
-            continue
-        gain = np.median(rgb_o[seen[b]], axis=0) / np.maximum(np.median(colour_r[b][seen[b]], axis=0), 1e-3)
-        out[b] *= np.clip(gain / max(float(np.exp(np.log(np.maximum(gain, 1e-6)).mean())), 1e-6), low, high)
+    low, high = np.log(WHITE_BALANCE_RANGE)
+    lit = (colour_r.sum(axis=-1) > DARK) & (rgb_o.sum(axis=-1) > DARK)[None] & seen  # (B, H, W)
+    log_ratio = np.log(rgb_o + 1e-2)[None] - np.log(colour_r + 1e-2)  # (B, H, W, 3)
+    log_ratio -= log_ratio.mean(axis=-1, keepdims=True)
+    for b in np.nonzero(lit.sum(axis=(1, 2)) >= 8)[0]:
+        log_gain = np.median(log_ratio[b][lit[b]], axis=0)
+        out[b] *= np.exp(np.clip(log_gain - log_gain.mean(), low, high))
     return out
 
 
