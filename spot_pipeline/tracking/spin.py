@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from spot_pipeline.geometry import invert
 from spot_pipeline.render import crop_intrinsics, square_box
 from spot_pipeline.tracking.model import Axis, Observation, TrackedObject
 from spot_pipeline.tracking.redetect import foreground_posterior
@@ -35,6 +37,9 @@ COLOUR_TOLERANCE = 0.12
 # is smoothed into the table behind it, but its colour is not.
 REGION_GAIN = 0.3
 MIN_DIFFERING = 0.02  # of the pose's rendered pixels: fewer differing, and the turns look the same
+# A turn that moves no part of the surface (at the 95th percentile) farther than this off itself leaves the
+# shape as it was (a box turned round): its silhouette differs only by the scan's errors and cannot judge it.
+SAME_SHAPE_M = 0.005
 DEPTH_SLACK = 0.02  # on the fine score, a turn chosen by its silhouette may fit the depth this much worse
 
 
@@ -73,6 +78,15 @@ def _scores(obs: Observation, obj: TrackedObject, candidates: np.ndarray, box, c
     behind = seen & (depth_o[None] > rendered.depth + BEHIND_M)
     contradicted = behind.sum(axis=(1, 2)) / np.maximum(seen.sum(axis=(1, 2)), 1)
     return explained - contradicted
+
+
+def _moves_a_part(obj: TrackedObject, X_a: np.ndarray, X_b: np.ndarray) -> bool:
+    """Whether pose X_b puts some part of the surface more than SAME_SHAPE_M off where pose X_a has
+    surface (a handle turned elsewhere), at the 95th percentile of the surface samples."""
+    points = obj.samples_O[:: max(len(obj.samples_O) // 1000, 1)]
+    X_ab = invert(X_a) @ X_b
+    moved = points @ X_ab[:3, :3].T + X_ab[:3, 3]
+    return float(np.percentile(cKDTree(points).query(moved)[0], 95)) > SAME_SHAPE_M
 
 
 def best_spin(
@@ -139,6 +153,8 @@ def _silhouette_gains(
     nearest = np.where(covered, depth_r, np.inf).min(axis=0)
     hidden = (depth_o > 0) & (depth_o < nearest - OCCLUDED_M)
     for k in range(1, len(candidates)):
+        if not _moves_a_part(obj, candidates[0], candidates[k]):
+            continue
         differ = (covered[k] ^ covered[0]) & ~hidden
         if differ.sum() >= MIN_DIFFERING * covered[0].sum():
             gains[k] = float((agree[k] - agree[0])[differ].mean())
