@@ -466,17 +466,23 @@ def test_a_still_object_half_hidden_by_a_hand_stays_where_it_fits_best():
     assert drift[True] < 0.008 and drift[False] > 0.02, drift
 
 
-def test_a_flat_object_is_not_taken_back_tilted_out_of_its_plane():
-    """A coaster's pose tilted 10° where it lies fits its colours as well; on a table it can only slide,
-    so the tracker does not take such a pose for it, while the flat one stands."""
+def _disc_on_a_table(mesh_colours, seen_colour) -> tuple[TrackedObject, np.ndarray, Observation]:
+    """A coaster-like disc coloured `mesh_colours` (RGBA, or a function of its vertices), seen from 45° above
+    at 0.5 m with `seen_colour` on a grey table: (object, X_CW, observation)."""
     disc = trimesh.creation.cylinder(radius=0.05, height=0.004, sections=48)
-    disc.visual.vertex_colors = [170, 60, 40, 255]
+    disc.visual.vertex_colors = mesh_colours(disc.vertices) if callable(mesh_colours) else mesh_colours
     obj = TrackedObject("coaster", disc)
     K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
     X_CW = make_pose(cv2.Rodrigues(np.array([-3 * np.pi / 4, 0, 0]))[0], [0.0, 0.0, 0.5])
     depth = obj.render_in_image(K, X_CW, (160, 120))
-    rgb = np.where((depth > 0)[..., None], [170, 60, 40], [110, 100, 90]).astype(np.uint8)
-    obs = Observation(depth, K, rgb)
+    rgb = np.where((depth > 0)[..., None], seen_colour, [110, 100, 90]).astype(np.uint8)
+    return obj, X_CW, Observation(depth, K, rgb)
+
+
+def test_a_flat_object_is_not_taken_back_tilted_out_of_its_plane():
+    """A coaster's pose tilted 10° where it lies fits its colours as well; on a table it can only slide,
+    so the tracker does not take such a pose for it, while the flat one stands."""
+    obj, X_CW, obs = _disc_on_a_table([170, 60, 40, 255], [170, 60, 40])
     tracker = ObjectTracker(obj, np.eye(4), TrackConfig(carry=None, hold_colours=True))
     tilted = X_CW @ make_pose(cv2.Rodrigues(np.array([np.radians(10), 0, 0]))[0])
     assert tracker._colours_agree(obs, tilted)  # the colours alone would take it
@@ -566,15 +572,12 @@ def test_an_object_whose_depth_fits_less_on_a_phone_is_taken_back():
 def test_a_flat_object_whose_colours_a_scan_got_wrong_is_tracked_from_the_first_frame():
     """A scanned mesh's colours (baked light, highlights) can agree with the image far below min_colour
     even at the right pose; what the object shows in its first frame sets the bar."""
-    disc = trimesh.creation.cylinder(radius=0.05, height=0.004, sections=48)
-    # Half of it baked in another light than the image shows, beyond what a white balance explains.
-    disc.visual.vertex_colors = np.where(disc.vertices[:, :1] > 0, [170, 60, 40, 255], [60, 120, 170, 255])
-    obj = TrackedObject("coaster", disc)
-    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
-    X_CW = make_pose(cv2.Rodrigues(np.array([-3 * np.pi / 4, 0, 0]))[0], [0.0, 0.0, 0.5])
-    depth = obj.render_in_image(K, X_CW, (160, 120))
-    rgb = np.where((depth > 0)[..., None], [150, 110, 50], [110, 100, 90]).astype(np.uint8)
-    obs = Observation(depth, K, rgb)
+
+    def half_in_another_light(vertices: np.ndarray) -> np.ndarray:
+        # Half of it baked in another light than the image shows, beyond what a white balance explains.
+        return np.where(vertices[:, :1] > 0, [170, 60, 40, 255], [60, 120, 170, 255])
+
+    obj, X_CW, obs = _disc_on_a_table(half_in_another_light, [150, 110, 50])
     tracker = ObjectTracker(obj, np.eye(4), TrackConfig(carry=None, hold_colours=True))
     assert tracker._colour(obs, X_CW) < TrackConfig().min_colour
     steps = [tracker.step(obs, invert(X_CW)) for _ in range(3)]

@@ -122,6 +122,12 @@ class TrackedObject:
         return Axis(direction, point)
 
     @cached_property
+    def surface_tree(self) -> tuple[np.ndarray, cKDTree]:
+        """About a thousand of the surface samples (P, 3) and their KD-tree, for shape comparisons."""
+        points = self.samples_O[:: max(len(self.samples_O) // 1000, 1)]
+        return points, cKDTree(points)
+
+    @cached_property
     def flips_O(self) -> np.ndarray:
         """Half turns (3, 4, 4) about the principal axes through the surface's centroid: a box, a plate
         or a can turned this way looks almost the same, and a registration may land on the wrong one."""

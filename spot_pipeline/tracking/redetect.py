@@ -19,17 +19,22 @@ def colour_histogram(obj: TrackedObject) -> np.ndarray | None:
     colours = obj.renderer.vertex_colours
     if colours is None:
         return None
-    hs = _hue_saturation(np.clip(colours * 255, 0, 255).astype(np.uint8))
-    hist, _, _ = np.histogram2d(hs[:, 0], hs[:, 1], bins=BINS, range=((0, 180), (0, 256)))
-    # Shading and the camera shift saturation and hue a little: spread each bin to its neighbours.
-    hist = cv2.GaussianBlur(hist.astype(np.float32), (0, 0), 1.5, borderType=cv2.BORDER_REPLICATE)
-    return hist / hist.sum()
+    return _histogram(_hue_saturation(np.clip(colours * 255, 0, 255).astype(np.uint8)))
 
 
 def _histogram(hs: np.ndarray) -> np.ndarray:
+    """Normalised hue-saturation histogram (30, 32) of HSV pairs (N, 2)."""
     hist, _, _ = np.histogram2d(hs[:, 0], hs[:, 1], bins=BINS, range=((0, 180), (0, 256)))
+    # Shading and the camera shift saturation and hue a little: spread each bin to its neighbours.
     hist = cv2.GaussianBlur(hist.astype(np.float32), (0, 0), 1.5, borderType=cv2.BORDER_REPLICATE)
     return hist / max(float(hist.sum()), 1e-9)
+
+
+def _bins(hs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The histogram bin (hue, saturation) of each HSV pair (N, 2)."""
+    hi = np.minimum((hs[:, 0].astype(int) * BINS[0]) // 180, BINS[0] - 1)
+    si = np.minimum((hs[:, 1].astype(int) * BINS[1]) // 256, BINS[1] - 1)
+    return hi, si
 
 
 def foreground_posterior(rgb_uint8: np.ndarray, foreground: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -37,8 +42,7 @@ def foreground_posterior(rgb_uint8: np.ndarray, foreground: np.ndarray, backgrou
     rather than the background pixels' (hue-saturation histograms of each), in [0, 1] (H, W)."""
     hs = _hue_saturation(rgb_uint8)
     fg, bg = _histogram(hs[foreground.ravel()]), _histogram(hs[background.ravel()])
-    hi = np.minimum((hs[:, 0].astype(int) * BINS[0]) // 180, BINS[0] - 1)
-    si = np.minimum((hs[:, 1].astype(int) * BINS[1]) // 256, BINS[1] - 1)
+    hi, si = _bins(hs)
     p_fg, p_bg = fg[hi, si], bg[hi, si]
     return (p_fg / np.maximum(p_fg + p_bg, 1e-9)).reshape(foreground.shape)
 
@@ -51,8 +55,7 @@ def colour_candidates(
     hs = _hue_saturation(obs.rgb)
     frame_hist, _, _ = np.histogram2d(hs[:, 0], hs[:, 1], bins=BINS, range=((0, 180), (0, 256)))
     ratio = model_hist / np.maximum(frame_hist / frame_hist.sum(), 1e-6)
-    hi = np.minimum((hs[:, 0].astype(int) * BINS[0]) // 180, BINS[0] - 1)
-    si = np.minimum((hs[:, 1].astype(int) * BINS[1]) // 256, BINS[1] - 1)
+    hi, si = _bins(hs)
     likely = np.minimum(ratio[hi, si], 1.0).reshape(h, w).astype(np.float32)
     likely = cv2.GaussianBlur(likely, (5, 5), 1.0)
     region = ((likely > 0.5) & obs.valid).astype(np.uint8)

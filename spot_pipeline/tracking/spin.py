@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import functools
-
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline.geometry import invert
@@ -85,17 +82,10 @@ def _scores(obs: Observation, obj: TrackedObject, candidates: np.ndarray, box, c
 def _moves_a_part(obj: TrackedObject, X_a: np.ndarray, X_b: np.ndarray) -> bool:
     """Whether pose X_b puts some part of the surface more than SAME_SHAPE_M off where pose X_a has
     surface (a handle turned elsewhere), at the 95th percentile of the surface samples."""
-    points, tree = _surface(obj)
+    points, tree = obj.surface_tree
     X_ab = invert(X_a) @ X_b
     moved = points @ X_ab[:3, :3].T + X_ab[:3, 3]
     return float(np.percentile(tree.query(moved)[0], 95)) > SAME_SHAPE_M
-
-
-@functools.lru_cache(maxsize=16)
-def _surface(obj: TrackedObject) -> tuple[np.ndarray, cKDTree]:
-    """About a thousand of the object's surface samples and their tree, built once per object."""
-    points = obj.samples_O[:: max(len(obj.samples_O) // 1000, 1)]
-    return points, cKDTree(points)
 
 
 def best_spin(
