@@ -33,6 +33,10 @@ def _table(result: dict) -> str:
         from spot_pipeline.bench.export import table
 
         return table(result)
+    if name == "reconstruct":
+        from spot_pipeline.bench.reconstruct import table
+
+        return table(result)
     if name == "train":
         from spot_pipeline.bench.train import table
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -10,17 +12,54 @@ from scipy.spatial import cKDTree
 from spot_pipeline.render import raycasting_scene
 
 
-def chamfer(a: trimesh.Trimesh, b: trimesh.Trimesh, samples: int = 20000) -> tuple[float, float, float]:
+def chamfer(
+    a: trimesh.Trimesh,
+    b: trimesh.Trimesh,
+    samples: int = 20000,
+    b_seen: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[float, float, float]:
     """Symmetric mean Chamfer distance in metres, with its accuracy (a → b) and completeness (b → a).
 
     Points sampled on each surface are measured to the other surface itself, not to its samples: the
     distance between two sample sets has a floor set by their spacing (a 40 cm oven against itself
-    scores 3.4 mm with 20,000 samples), which would hide the errors of large objects."""
+    scores 3.4 mm with 20,000 samples), which would hide the errors of large objects. `b_seen` maps
+    b's samples (N, 3) to (N,) bool: completeness only over the part of b a sensor saw."""
     pa = trimesh.sample.sample_surface(a, samples, seed=1)[0]
     pb = trimesh.sample.sample_surface(b, samples, seed=2)[0]
+    if b_seen is not None:
+        pb = pb[b_seen(pb)]
     accuracy = float(_distance_to_surface(b, pa).mean())
     completeness = float(_distance_to_surface(a, pb).mean())
     return (accuracy + completeness) / 2, accuracy, completeness
+
+
+def seen_from(
+    mesh: trimesh.Trimesh,
+    K: np.ndarray,
+    size: tuple[int, int],
+    X_MC: np.ndarray,
+    tolerance: float = 0.002,
+) -> Callable[[np.ndarray], np.ndarray]:
+    """A test of which points on the mesh some camera X_MC (N, 4, 4) with intrinsics K and image
+    size (W, H) sees unoccluded by the mesh: (P, 3) points in the mesh frame → (P,) bool."""
+    scene = raycasting_scene(mesh.vertices, mesh.faces)
+
+    def test(points: np.ndarray) -> np.ndarray:
+        seen = np.zeros(len(points), bool)
+        for X in X_MC:
+            p_C = (points - X[:3, 3]) @ X[:3, :3]  # (P, 3) in the camera
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = K[0, 0] * p_C[:, 0] / p_C[:, 2] + K[0, 2]
+                v = K[1, 1] * p_C[:, 1] / p_C[:, 2] + K[1, 2]
+            ahead = (p_C[:, 2] > 0) & (u >= -0.5) & (u < size[0] - 0.5) & (v >= -0.5) & (v < size[1] - 0.5)
+            ray = points[ahead] - X[:3, 3]
+            distance = np.linalg.norm(ray, axis=1)
+            rays = np.hstack([np.broadcast_to(X[:3, 3], ray.shape), ray / distance[:, None]])
+            hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+            seen[np.flatnonzero(ahead)[hit > distance - tolerance]] = True
+        return seen
+
+    return test
 
 
 def _distance_to_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ import numpy as np
 import trimesh
 
 from spot_pipeline import viz
+from spot_pipeline.camera import EDGE_ON_DEG
 from spot_pipeline.capture import Capture
 from spot_pipeline.errors import InputError
 from spot_pipeline.geometry import invert, make_pose, rotation_distance
@@ -25,7 +26,7 @@ VERSION = "2"
 SCOPE = "object"
 UPSTREAM = ("ingest",)
 READS_RAW = True  # the mesh file, when the manifest gives one
-LIBRARIES = ("spot_pipeline.reconstruct",)
+LIBRARIES = ("spot_pipeline.reconstruct", "spot_pipeline.camera")
 PUBLISH = {"mesh.ply": "meshes/{subject}.ply", "object.json": "meshes/{subject}.json"}
 
 
@@ -48,7 +49,9 @@ class Params:
     refine_smooth_frames: float = 3.0  # drift is slow: corrections are smoothed over this many frames
     margin: float = 0.01  # around the object's footprint when masking frames
     min_confidence: int = 1  # LiDAR confidence below this is not fused (the sensor's 'low')
-    edge_jump: float = 0.01  # depth steps to a neighbour above this mark edge pixels, not fused
+    # A depth step to a neighbour steeper than a surface seen this edge-on marks an edge pixel, not
+    # fused; a pixel whose surface is seen more edge-on (a ramp smoothed over an edge) does not carve.
+    max_view_angle_deg: float = EDGE_ON_DEG
 
 
 def context(manifest, subject: str) -> dict:
@@ -78,7 +81,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         cut_height=params.cut_height,
         margin=params.margin,
         min_confidence=params.min_confidence,
-        edge_jump=params.edge_jump,
+        max_view_angle_deg=params.max_view_angle_deg,
     )
     refinement = None
     before = X_WC.copy()

@@ -1,13 +1,16 @@
-"""The solid from fusion and carving: a part thinner than a voxel lying on the table survives."""
+"""The solid from fusion and carving: thin parts on the table, edge pixels, what a scan can see."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
+import trimesh
 
-from spot_pipeline.camera import look_at
+from spot_pipeline.camera import facing, look_at
 from spot_pipeline.geometry import invert
+from spot_pipeline.metrics import chamfer, seen_from
 from spot_pipeline.reconstruct.carve import FreeSpace, marching_cubes, solid_sdf
-from spot_pipeline.reconstruct.fuse import integrate, new_volume
+from spot_pipeline.reconstruct.fuse import clean_edges, integrate, new_volume
 from spot_pipeline.reconstruct.scan import lattice_frame
 
 VOXEL = 0.0025
@@ -75,3 +78,61 @@ def test_a_table_seen_obliquely_fuses_on_its_plane():
     below, above = value[np.argmin(z)], value[np.argmax(z)]  # the voxels at -VOXEL and +VOXEL
     crossing = -VOXEL + 2 * VOXEL * below / (below - above)
     assert abs(crossing) < 0.0002, crossing
+
+
+def _box_before_wall(smoothing_px: float) -> np.ndarray:
+    """Depth (192, 256) of a box face at 0.5 m before a wall at 1.5 m, smoothed over the edge as a
+    phone's LiDAR is (Gaussian, blind to the step)."""
+    depth = np.full((192, 256), 1.5, np.float32)
+    depth[48:144, 64:192] = 0.5
+    if smoothing_px > 0:
+        depth = cv2.GaussianBlur(depth, (0, 0), smoothing_px)
+    return depth
+
+
+def test_a_depth_ramp_smoothed_over_an_edge_neither_fuses_nor_carves():
+    depth = _box_before_wall(1.3)
+    confidence = np.full(depth.shape, 2, np.uint8)
+    clean = clean_edges(depth, confidence, K, 1, 80.0)
+    carving = facing(depth, K, 80.0)
+    true = _box_before_wall(0.0)
+    # The ramp's pixels are points off both surfaces: none is fused (but for the wall's corners,
+    # within its noise at 1.5 m), and none that would carve into the box (its depth behind the face)
+    # by more than 6 mm, which only the box's corners come near.
+    off = np.abs(depth - true) > 0.02
+    assert not np.any(off & (clean > 0)), np.argwhere(off & (clean > 0))[:5]
+    into_box = (true == 0.5) & (depth > 0.5 + 0.006)
+    assert into_box.any() and not np.any(into_box & carving)
+    # Away from the outline both surfaces are kept whole.
+    assert np.all(clean[60:132, 76:180] > 0) and np.all(clean[:30] > 0)
+
+
+def test_an_oblique_wall_a_metre_off_is_kept():
+    # A plane at 1 m seen at 60 degrees from its normal: its pixels step about 9 mm in depth, more
+    # than a fixed centimetre-scale edge rule allows once noise is added, much less than an edge.
+    u = np.mgrid[0:192, 0:256][1].astype(np.float32)
+    x = (u - K[0, 2]) / K[0, 0]
+    depth = (1.0 / (1.0 - np.tan(np.radians(60)) * x)).astype(np.float32)  # plane z = 1 + tan60 · X
+    depth[(depth <= 0) | (depth > 3)] = 0
+    depth += np.random.default_rng(0).normal(0, 0.003, depth.shape).astype(np.float32) * (depth > 0)
+    near = (depth > 0.6) & (depth < 1.4)
+    clean = clean_edges(depth, np.full(depth.shape, 2, np.uint8), K, 1, 80.0)
+    assert (clean[near] > 0).mean() > 0.95, (clean[near] > 0).mean()
+
+
+def test_completeness_counts_only_what_a_camera_saw():
+    # A box with a deep narrow slot, seen from outside: the slot's inside is not measured.
+    box = trimesh.creation.box([0.3, 0.3, 0.3])
+    slot = trimesh.creation.box([0.3, 0.2, 0.02], trimesh.transformations.translation_matrix([0.02, 0, 0]))
+    body = box.difference(slot)
+    filled = box  # a reconstruction that closed the slot
+    cameras = np.stack(
+        [
+            look_at(0.8 * np.array([np.cos(a), np.sin(a), 0.6]), np.zeros(3), np.array([0, 0, 1.0]))
+            for a in np.radians(np.arange(0, 360, 45))
+        ]
+    )
+    seen = seen_from(body, K, (256, 192), cameras)
+    whole = chamfer(filled, body)[2]
+    observed = chamfer(filled, body, b_seen=seen)[2]
+    assert whole > 0.01 and observed < 0.0005, (whole, observed)

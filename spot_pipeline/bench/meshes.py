@@ -15,7 +15,7 @@ import open3d as o3d
 import trimesh
 
 from spot_pipeline.geometry import invert
-from spot_pipeline.metrics import chamfer, rigid_fit
+from spot_pipeline.metrics import chamfer, rigid_fit, seen_from
 
 ICP_SAMPLES = 6000
 ICP_DISTANCE_M = 0.01
@@ -69,28 +69,67 @@ def true_frames(folder: Path, plan) -> dict[str, np.ndarray]:
 
 
 def reconstruction_rows(folder: Path, plan) -> list[dict]:
-    """Per scanned object: Chamfer distance (mm) of its reconstruction to the true mesh, placed by the
-    scan's true poses (no fitting), and the extent error as a share of its size."""
+    """Per scanned object of a plan, `compare_reconstruction`'s row."""
     rows = []
     for node in plan.nodes:
         if node.stage.name != "reconstruct" or not plan.cache.has("reconstruct", node.key):
             continue
         entry = plan.cache.entry_dir("reconstruct", node.key) / "out"
-        if json.loads((entry / "object.json").read_text()).get("source") != "scan":
-            continue
-        mesh = trimesh.load(entry / "mesh.ply", force="mesh")
-        truth = trimesh.load(folder / "gt" / "meshes" / f"{node.subject}.ply", force="mesh")
-        mesh.apply_transform(scan_frame(folder, node.subject, entry))
-        distance, accuracy, completeness = (1000 * v for v in chamfer(mesh, truth))
-        size = float(truth.extents.max())
-        rows.append(
-            {
-                "object": node.subject,
-                "chamfer_mm": round(distance, 2),
-                "accuracy_mm": round(accuracy, 2),
-                "completeness_mm": round(completeness, 2),
-                "extent_error_of_size": round(float(np.abs(mesh.extents - truth.extents).max() / size), 4),
-                "watertight": bool(mesh.is_watertight),
-            }
-        )
+        if json.loads((entry / "object.json").read_text()).get("source") == "scan":
+            rows.append(compare_reconstruction(folder, node.subject, entry))
     return rows
+
+
+def compare_reconstruction(folder: Path, name: str, entry_out: Path) -> dict:
+    """A reconstruction against the true mesh, placed by the scan's true poses (no fitting).
+
+    Chamfer distance (mm) with completeness over the part of the true surface the scan's cameras saw
+    (what no view reached, such as the inside of a narrow slot, no reconstruction can know), and
+    over the whole surface beside it; the extent error as a share of the object's size.
+    """
+    mesh = trimesh.load(entry_out / "mesh.ply", force="mesh")
+    truth = trimesh.load(folder / "gt" / "meshes" / f"{name}.ply", force="mesh")
+    mesh.apply_transform(scan_frame(folder, name, entry_out))
+    seen = _seen_by_scan(folder, name, truth)
+    distance, accuracy, completeness = (1000 * v for v in chamfer(mesh, truth, b_seen=seen))
+    whole, _, whole_completeness = (1000 * v for v in chamfer(mesh, truth))
+    samples = trimesh.sample.sample_surface(truth, 4000, seed=3)[0]
+    size = float(truth.extents.max())
+    return {
+        "object": name,
+        "size_m": round(size, 3),
+        "chamfer_mm": round(distance, 2),
+        "accuracy_mm": round(accuracy, 2),
+        "completeness_mm": round(completeness, 2),
+        "seen_share": round(float(seen(samples).mean()), 3),
+        "chamfer_whole_mm": round(whole, 2),
+        "completeness_whole_mm": round(whole_completeness, 2),
+        "extent_ratio": [round(float(r), 3) for r in mesh.extents / truth.extents],
+        "extent_error_of_size": round(float(np.abs(mesh.extents - truth.extents).max() / size), 4),
+        "watertight": bool(mesh.is_watertight),
+    }
+
+
+RECONSTRUCTION_HEADER = (
+    "| task | object | Chamfer mm | accuracy mm | completeness mm | seen | Chamfer (whole) mm "
+    "| extent error | watertight |"
+)
+
+
+def reconstruction_cells(row: dict) -> str:
+    """A `compare_reconstruction` row as the table cells after the task's."""
+    return (
+        f"{row['object']} | {row['chamfer_mm']:.2f} | {row['accuracy_mm']:.2f} | "
+        f"{row['completeness_mm']:.2f} | "
+        f"{100 * row['seen_share']:.0f}% | {row['chamfer_whole_mm']:.2f} | "
+        f"{100 * row['extent_error_of_size']:.1f}% | {row['watertight']}"
+    )
+
+
+def _seen_by_scan(folder: Path, name: str, truth: trimesh.Trimesh):
+    """Which points of the true mesh (its frame) the scan's true depth cameras saw."""
+    gt = folder / "gt" / f"{name}_scan"
+    info = json.loads((gt / "info.json").read_text())
+    poses = np.load(gt / "poses.npz")
+    X_OC = np.einsum("ij,njk->nik", invert(poses["X_WO_object"][0]), poses["X_WC"])
+    return seen_from(truth, np.array(info["K_depth"]), tuple(info["depth_size"]), X_OC)

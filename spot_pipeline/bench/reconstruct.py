@@ -12,13 +12,9 @@ import json
 import tempfile
 from pathlib import Path
 
-import numpy as np
-import trimesh
-
 from spot_pipeline import runner
-from spot_pipeline.bench.meshes import scan_frame
+from spot_pipeline.bench.meshes import RECONSTRUCTION_HEADER, compare_reconstruction, reconstruction_cells
 from spot_pipeline.bench.track import YCB_PAIRS
-from spot_pipeline.metrics import chamfer
 from spot_pipeline.synth.generate import SynthConfig, generate
 from spot_pipeline.synth.tasks import TASKS
 
@@ -79,22 +75,31 @@ def _reconstruct_all(folder: Path, overrides: dict | None) -> list[dict]:
 def _compare(folder: Path, name: str, entry: Path) -> dict:
     record = json.loads((entry / "manifest.json").read_text())
     info = json.loads((entry / "out" / "object.json").read_text())
-    mesh = trimesh.load(entry / "out" / "mesh.ply")
-    truth = trimesh.load(folder / "gt" / "meshes" / f"{name}.ply")
-    mesh.apply_transform(scan_frame(folder, name, entry / "out"))
-    distance, accuracy, completeness = (1000 * v for v in chamfer(mesh, truth))
-    size = float(truth.extents.max())
     return {
-        "object": name,
-        "size_m": round(size, 3),
-        "chamfer_mm": round(distance, 2),
-        "accuracy_mm": round(accuracy, 2),
-        "completeness_mm": round(completeness, 2),
-        "extent_ratio": [round(float(r), 3) for r in mesh.extents / truth.extents],
-        "extent_error_of_size": round(float(np.abs(mesh.extents - truth.extents).max() / size), 4),
-        "watertight": bool(mesh.is_watertight),
+        **compare_reconstruction(folder, name, entry / "out"),
         "stage_s": record["wall_s"],
         "peak_rss_mb": record["peak_rss_mb"],
         "pose_refinement": info.get("pose_refinement"),
         "estimated_poses": info.get("estimated_poses"),
     }
+
+
+def table(result: dict) -> str:
+    """The benchmark's Markdown table: one row per scenario and object."""
+    header = RECONSTRUCTION_HEADER.replace("| task |", "| scenario | task |") + " s | peak MB |"
+    lines = [
+        f"Scans of {result['scan_frames']} frames, realism {result['realism']}; completeness over the true"
+        " surface the scan's cameras saw, and (whole) over all of it.",
+        "",
+        header,
+        "|" + "---|" * (header.count("|") - 1),
+    ]
+    for r in result["objects"]:
+        if r.get("failed") is not None or "chamfer_mm" not in r:
+            lines.append(f"| {r['scenario']} | {r['task']} | {r['object']} | failed: {r.get('failed')} |")
+            continue
+        lines.append(
+            f"| {r['scenario']} | {r['task']} | {reconstruction_cells(r)} | {r['stage_s']:.0f} | "
+            f"{r['peak_rss_mb']:.0f} |"
+        )
+    return "\n".join(lines)

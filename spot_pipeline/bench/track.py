@@ -16,7 +16,12 @@ import numpy as np
 import trimesh
 
 from spot_pipeline import runner
-from spot_pipeline.bench.meshes import reconstruction_rows, true_frames
+from spot_pipeline.bench.meshes import (
+    RECONSTRUCTION_HEADER,
+    reconstruction_cells,
+    reconstruction_rows,
+    true_frames,
+)
 from spot_pipeline.geometry import rotation_distance
 from spot_pipeline.manifest import load_manifest
 from spot_pipeline.metrics import add, add_s, auc
@@ -301,12 +306,11 @@ def table(result: dict) -> str:
     if result.get("reconstructions"):
         lines += [
             "",
-            "| task | object | Chamfer mm | accuracy mm | completeness mm | extent error | watertight |",
+            "Reconstructed meshes against the true ones; completeness over the true surface the scan saw,"
+            " and (whole) over all of it:",
+            "",
+            RECONSTRUCTION_HEADER,
+            "|---|---|---|---|---|---|---|---|---|",
         ]
-        lines.append("|---|---|---|---|---|---|---|")
-        for r in result["reconstructions"]:
-            lines.append(
-                f"| {r['task']} | {r['object']} | {r['chamfer_mm']:.2f} | {r['accuracy_mm']:.2f} | "
-                f"{r['completeness_mm']:.2f} | {100 * r['extent_error_of_size']:.1f}% | {r['watertight']} |"
-            )
+        lines += [f"| {r['task']} | {reconstruction_cells(r)} |" for r in result["reconstructions"]]
     return "\n".join(lines)

@@ -7,19 +7,21 @@ import open3d as o3d
 import open3d.core as o3c
 import trimesh
 
+from spot_pipeline.camera import view_slopes
 from spot_pipeline.geometry import invert
 
 
 def clean_edges(
-    depth: np.ndarray, confidence: np.ndarray, min_confidence: int, max_jump: float
+    depth: np.ndarray, confidence: np.ndarray, K: np.ndarray, min_confidence: int, max_view_angle_deg: float
 ) -> np.ndarray:
-    """Depth without low-confidence pixels and without pixels beside a depth step (flying pixels)."""
-    padded = np.pad(depth, 1, mode="edge")
-    jump = np.zeros_like(depth)
-    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
-        neighbour = padded[dy : dy + depth.shape[0], dx : dx + depth.shape[1]]
-        jump = np.maximum(jump, np.where(neighbour > 0, np.abs(neighbour - depth), max_jump + 1))
-    keep = (depth > 0) & (confidence >= min_confidence) & (jump <= max_jump)
+    """Depth without low-confidence pixels and without pixels beside a depth step (flying pixels).
+
+    A step is steeper than a surface seen at `max_view_angle_deg` from its ray would make: how large
+    that is grows with the depth, so a table a metre away seen obliquely is kept and a pixel
+    straddling a mug's outline at 30 cm is not.
+    """
+    steepest, _ = view_slopes(depth, K)
+    keep = (depth > 0) & (confidence >= min_confidence) & (steepest <= np.tan(np.radians(max_view_angle_deg)))
     return np.where(keep, depth, 0.0).astype(np.float32)
 
 

@@ -37,9 +37,12 @@ def _solve_correction(
     prior_m: float,
     iterations: int = 10,
     point_normals: np.ndarray | None = None,
-) -> np.ndarray:
-    """Twist (ω, v) (6,) about `centre` that best moves the points onto the model surface."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Twist (ω, v) (6,) about `centre` that best moves the points onto the model surface, and the
+    information (6, 6) the matches hold on a twist about the origin, in open3d's convention (summed
+    over the matches, the noise left out): none along a motion that slides the surface along itself."""
     twist = np.zeros(6)
+    information = np.zeros((6, 6))
     prior = np.diag([1 / prior_rad**2] * 3 + [1 / prior_m**2] * 3)
     for _ in range(iterations):
         R = Rotation.from_rotvec(twist[:3]).as_matrix()
@@ -54,13 +57,15 @@ def _solve_correction(
         residual = np.einsum("ij,ij->i", n, p - q)
         weight = np.minimum(1.0, 1.5 * noise / np.maximum(np.abs(residual), 1e-12))  # Huber
         J = np.c_[np.cross(p - centre, n), n]  # (M, 6)
+        J_origin = np.c_[np.cross(p, n), n]
+        information = (J_origin * weight[:, None]).T @ J_origin
         H = (J * weight[:, None]).T @ J / noise**2 + prior
         g = (J * weight[:, None]).T @ residual / noise**2 + prior @ twist
         step = -np.linalg.solve(H, g)
         twist += step
         if np.linalg.norm(step[:3]) < 1e-6 and np.linalg.norm(step[3:]) < 1e-6:
             break
-    return twist
+    return twist, information
 
 
 def _twist_pose(twist: np.ndarray) -> np.ndarray:
@@ -91,7 +96,7 @@ def refine_poses(
             continue
         if len(points) > max_points:  # neighbouring depth pixels are not independent measurements
             points = points[rng.choice(len(points), max_points, replace=False)]
-        twists[i] = _solve_correction(
+        twists[i], _ = _solve_correction(
             points, tree, samples, normals, centre, max_distance, noise, np.radians(prior_deg), prior_m
         )
     if smooth_frames > 0:
@@ -115,7 +120,8 @@ def refine_poses_graph(
 
     Edges join every pair of keyframes whose views overlap, each measured by the regularised
     point-to-plane fit between their masked points (matches only between surfaces both views saw,
-    by their normals); open3d's global optimisation (with line-process pruning of the
+    by their normals), with the information its matches hold; a prior of the drift's size ties
+    every keyframe to the first; open3d's global optimisation (with line-process pruning of the
     bad loop edges) spreads the loop-closure error over the scan, the first keyframe held fixed,
     and the frames in between are interpolated (drift is slow).
     """
@@ -140,7 +146,7 @@ def refine_poses_graph(
             if b > a + 1 and cos < np.cos(np.radians(max_view_angle_deg)):
                 continue
             source = np.asarray(clouds[i].points)
-            twist = _solve_correction(
+            twist, information = _solve_correction(
                 source,
                 trees[j],
                 np.asarray(clouds[j].points),
@@ -160,10 +166,14 @@ def refine_poses_graph(
                 if b == a + 1:  # keep the chain whole: trust the odometry between neighbours
                     graph.edges.append(reg.PoseGraphEdge(a, b, np.eye(4), 1e3 * np.eye(6), uncertain=False))
                 continue
-            information = reg.get_information_matrix_from_point_clouds(
-                clouds[i], clouds[j], max_distance / 3, T
-            )
             graph.edges.append(reg.PoseGraphEdge(a, b, T, information, uncertain=b > a + 1))
+    # The drift's prior on every keyframe, as an edge to the first: where no overlap constrains a
+    # motion (a vase turned about its axis slides along itself), the chain of edges would otherwise
+    # let it walk, a few tenths of a degree per edge, ten degrees round the scan.
+    noise = 0.002
+    drift = noise**2 * np.diag([1 / np.radians(prior_deg) ** 2] * 3 + [1 / prior_m**2] * 3)
+    for a in range(1, len(keys)):
+        graph.edges.append(reg.PoseGraphEdge(0, a, np.eye(4), drift, uncertain=False))
     reg.global_optimization(
         graph,
         reg.GlobalOptimizationLevenbergMarquardt(),

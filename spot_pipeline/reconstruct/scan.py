@@ -8,7 +8,7 @@ import numpy as np
 import trimesh
 
 from spot_pipeline import progress
-from spot_pipeline.camera import backproject
+from spot_pipeline.camera import EDGE_ON_DEG, backproject, facing
 from spot_pipeline.capture import Capture
 from spot_pipeline.geometry import invert, make_pose, transform_points
 from spot_pipeline.reconstruct.carve import FreeSpace, marching_cubes, paint, solid_sdf
@@ -28,7 +28,7 @@ class FusionConfig:
     margin: float = 0.01  # around the footprint, for masks and for the solid
     min_confidence: int = 1  # for fusion
     carve_min_confidence: int = 1
-    edge_jump: float = 0.01
+    max_view_angle_deg: float = EDGE_ON_DEG  # depth steps steeper than a surface seen this edge-on are edges
 
 
 @dataclass
@@ -75,7 +75,12 @@ def fuse_object(
         integrate(volume, object_depth, frame.rgb, frame.K, X_VC, config.depth_max, config.trunc_voxels)
         # Carving trusts more pixels than fusion does: the ones beside the silhouette carve the
         # space next to the object, and a flying pixel there only carves inside the TSDF's band.
-        carving = (frame.confidence >= config.carve_min_confidence) & (frame.depth < config.depth_max)
+        # Nor do they trust a ramp smoothed over an edge: its far side would carve into the object.
+        carving = (
+            (frame.confidence >= config.carve_min_confidence)
+            & (frame.depth < config.depth_max)
+            & facing(frame.depth, frame.K, config.max_view_angle_deg)
+        )
         space.add(np.where(carving, frame.depth, 0.0), frame.K, X_VC)
         if points is not None:
             points.append(transform_points(X_TabC, backproject(frame.K, object_depth)))
@@ -116,6 +121,8 @@ def masked_points(
 
 def _object_depth(frame, region: ObjectRegion, X_WC: np.ndarray, config: FusionConfig, raster) -> np.ndarray:
     """The frame's clean depth inside the object's prism (with the table under and right round it)."""
-    depth = clean_edges(frame.depth, frame.confidence, config.min_confidence, config.edge_jump)
+    depth = clean_edges(
+        frame.depth, frame.confidence, frame.K, config.min_confidence, config.max_view_angle_deg
+    )
     mask = region_mask(region, depth, frame.K, X_WC, config.margin, min_height=-config.margin, raster=raster)
     return np.where(mask, depth, 0.0)
