@@ -32,7 +32,12 @@ VERSION = "1"
 SCOPE = "capture"
 KINDS = ("demo",)
 UPSTREAM = ("ingest", "reconstruct", "segment")
-LIBRARIES = ("spot_pipeline.tracking", "spot_pipeline.render", "spot_pipeline.segment")
+LIBRARIES = (
+    "spot_pipeline.tracking",
+    "spot_pipeline.render",
+    "spot_pipeline.segment",
+    "spot_pipeline.camera",
+)
 PUBLISH = {"tracks.parquet": "{subject}/tracks.parquet", "track.json": "{subject}/track.json"}
 METHODS = ("render-compare", "icp", "point-tracking")
 
@@ -104,6 +109,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
         }
     rows, masks, seconds = [], {role: [] for role in objects}, dict.fromkeys(objects, 0.0)
     statuses = {role: None for role in objects}
+    turned_back = dict.fromkeys(objects, 0)
     templates: dict[str, ObjectTemplate] = {}
     previous: dict = {}
     # The target first: it is usually the larger and the stiller, and its fresh render then serves as the
@@ -128,6 +134,14 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
             seconds[role] += time.perf_counter() - started
             if step.retract:
                 _take_back(rows, role, *step.retract)
+            if step.turn_back:
+                _turn_back(rows, masks[role], role, objects[role], frame.K, capture.size, *step.turn_back)
+                turned_back[role] += step.turn_back[0]
+                viz.log_text(
+                    rec, f"status/{objects[role].name}",
+                    f"frame {frame.index}: turned about its axis, and the {step.turn_back[0]} frames before",
+                    static=False,
+                )  # fmt: skip
             steps[role] = step
             rows.append(_row(frame, role, objects[role].name, step))
             masks[role].append(np.packbits(step.rendered > 0, axis=-1))
@@ -142,6 +156,7 @@ def run(inputs, params: Params, out_dir: Path, rec) -> None:
             reinits=statuses_role.count(REINIT),
             tracking_fps=round(len(capture) / max(seconds[role], 1e-9), 1),
             mean_confidence=round(float(np.mean([r["confidence"] for r in rows if r["role"] == role])), 4),
+            turned_back_frames=turned_back[role],
         )
     (out_dir / "track.json").write_text(json.dumps(report, indent=2))
 
@@ -202,6 +217,29 @@ def _take_back(rows: list[dict], role: str, count: int, X_WO: np.ndarray) -> Non
         row.update(zip(POSE_COLUMNS, [*t, *q], strict=True))
         row.update(zip(("w" + c for c in POSE_COLUMNS), [*wt, *wq], strict=True))
         row["carried"] = False
+
+
+def _turn_back(
+    rows: list[dict],
+    masks: list,
+    role: str,
+    obj: TrackedObject,
+    K: np.ndarray,
+    size: tuple[int, int],
+    count: int,
+    X_OT: np.ndarray,
+) -> None:
+    """Turn the object in the last `count` rows of a role by X_OT (object frame) and render their masks
+    again: those frames tracked it turned the wrong way about its near-symmetry axis."""
+    mine = [r for r in rows if r["role"] == role][-count:]
+    for row, k in zip(mine, range(len(masks) - len(mine), len(masks)), strict=True):
+        X_CO, X_WO = _pose_of(row, "") @ X_OT, _pose_of(row, "w") @ X_OT
+        q, t = pose_to_quat(X_CO)
+        wq, wt = pose_to_quat(X_WO)
+        row.update(zip(POSE_COLUMNS, [*t, *q], strict=True))
+        row.update(zip(("w" + c for c in POSE_COLUMNS), [*wt, *wq], strict=True))
+        rendered = obj.render_in_image(K, X_CO, size)
+        masks[k] = np.packbits(rendered > 0, axis=-1)
 
 
 def _pose_of(row: dict, prefix: str) -> np.ndarray:

@@ -15,6 +15,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from spot_pipeline import runner
+from spot_pipeline.camera import look_at
 from spot_pipeline.capture import Capture
 from spot_pipeline.geometry import invert, make_pose, pose_from_quat
 from spot_pipeline.metrics import add, add_s, auc, mask_iou
@@ -524,8 +525,9 @@ def test_a_colour_cast_does_not_keep_a_visible_handle_hidden():
     colour = np.where(rendered.mask[0][..., None], rendered.colour[0], [0.45, 0.3, 0.2]) * cast
     obs = Observation(depth, K, np.clip(colour * 255, 0, 255).astype(np.uint8))
     hidden = spun(X_CO, obj.spin_axis, np.radians([180.0]))[0]  # the handle turned to the back
-    turned, turn = best_spin(obs, obj, hidden, obj.spin_axis)
-    assert turned is not None and turn == 12
+    check = best_spin(obs, obj, hidden, obj.spin_axis)
+    turned = check.X_CO
+    assert turned is not None and check.turn == 12
     assert turn_gain(obs, obj, hidden, turned) > 0
     assert add(turned[None], X_CO[None], obj.samples_O)[0] < 0.005
 
@@ -602,3 +604,71 @@ def test_a_white_balance_cast_keeps_colours_agreeing_but_another_colour_does_not
         obs = Observation(depth, K, rgb.astype(np.uint8))
         colour = score_poses(obs, obj, X_CO[None], box_px, 64).colour[0]
         assert low <= colour <= high
+
+
+def test_a_turn_found_later_is_taken_back_to_the_frames_before():
+    """A one-colour cup tracked turned round, its handle hidden in front of its body: once the camera
+    has gone round far enough to show the handle against the table, the frames before are turned too."""
+    body = trimesh.creation.cylinder(radius=0.04, height=0.095, sections=48)
+    handle = trimesh.creation.box((0.03, 0.012, 0.05))
+    handle.apply_translation([0.052, 0.0, 0.0])
+    cup = trimesh.util.concatenate([body, handle])
+    cup.visual.vertex_colors = np.tile([40, 70, 200, 255], (len(cup.vertices), 1))
+    obj = TrackedObject("cup", cup)
+    table = trimesh.creation.box((1.0, 1.0, 0.01))
+    table.apply_translation([0.0, 0.0, -0.0525])  # the cup's base on the table top
+    layers = (obj, TrackedObject("table", table))
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    wrong = spun(np.eye(4), obj.spin_axis, np.radians([180.0]))[0]  # the handle towards the camera
+    tracker = ObjectTracker(obj, wrong, TrackConfig(carry=None))
+    steps = []
+    for azimuth in np.radians(np.linspace(180.0, 100.0, 40)):  # from behind the handle to its side
+        X_CW = invert(
+            look_at(0.5 * np.array([np.cos(azimuth), np.sin(azimuth), 0.5]), np.zeros(3), [0, 0, 1.0])
+        )
+        rendered = [m.renderer.render(K, X_CW[None], (160, 120), colours=True) for m in layers]
+        depth = np.stack([np.where(r.depth[0] > 0, r.depth[0], np.inf) for r in rendered])
+        colour = np.where(depth.argmin(axis=0)[..., None] == 0, rendered[0].colour[0], [0.5, 0.35, 0.2])
+        z = np.where(np.isfinite(depth.min(axis=0)), depth.min(axis=0), 0.0).astype(np.float32)
+        steps.append(
+            tracker.step(Observation(z, K, np.clip(colour * 255, 0, 255).astype(np.uint8)), invert(X_CW))
+        )
+    turned = [i for i, s in enumerate(steps) if s.turn_back]
+    assert len(turned) == 1, turned
+    count, X_OT = steps[turned[0]].turn_back
+    assert count == turned[0]  # every frame before: nothing had shown the turn
+    poses = [s.X_WO @ X_OT if i < turned[0] else s.X_WO for i, s in enumerate(steps)]
+    errors = np.degrees([Rotation.from_matrix(X[:3, :3]).magnitude() for X in poses])
+    assert np.all(errors < 8.0), errors.round(1)
+
+
+def test_the_track_stage_turns_back_the_rows_and_masks_of_one_role():
+    from types import SimpleNamespace
+
+    from stages.track import _pose_of, _row, _turn_back
+
+    obj = _handled_cup()
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    X_CO = make_pose(cv2.Rodrigues(np.array([1.9, 0.0, 0.0]))[0], [0.0, 0.0, 0.5])
+    X_WC = make_pose(t=[0.1, 0.0, 0.0])
+    rows, masks = [], []
+    for i in range(3):
+        frame = SimpleNamespace(index=i, timestamp=i / 30)
+        for role in ("source", "target"):
+            step = SimpleNamespace(
+                X_CO=X_CO, X_WO=X_WC @ X_CO, confidence=0.9, status="tracked", carried=False
+            )
+            rows.append(_row(frame, role, obj.name, step))
+        masks.append(np.packbits(obj.render_in_image(K, X_CO, (160, 120)) > 0, axis=-1))
+    X_OT = spun(np.eye(4), obj.spin_axis, np.radians([90.0]))[0]
+    _turn_back(rows, masks, "source", obj, K, (160, 120), 2, X_OT)
+    source = [r for r in rows if r["role"] == "source"]
+    np.testing.assert_allclose(_pose_of(source[0], ""), X_CO, atol=1e-9)  # before the two turned back
+    for row in source[1:]:
+        np.testing.assert_allclose(_pose_of(row, ""), X_CO @ X_OT, atol=1e-9)
+        np.testing.assert_allclose(_pose_of(row, "w"), X_WC @ X_CO @ X_OT, atol=1e-9)
+    for row in (r for r in rows if r["role"] == "target"):
+        np.testing.assert_allclose(_pose_of(row, ""), X_CO, atol=1e-9)
+    turned = np.packbits(obj.render_in_image(K, X_CO @ X_OT, (160, 120)) > 0, axis=-1)
+    assert np.array_equal(masks[1], turned) and np.array_equal(masks[2], turned)
+    assert not np.array_equal(masks[0], turned)

@@ -212,7 +212,7 @@ def register(
     # The mask may come from a detector that guessed the turn of a near-symmetric object; the depth
     # and colours around it have the last word.
     if not obj.symmetric_z:
-        turned, _ = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, obj.spin_axis)
+        turned = best_spin(Observation(obs.depth, obs.K, obs.rgb), obj, X_final, obj.spin_axis).X_CO
         if turned is not None:
             X_final = refine(masked, obj, turned, config.final).X_CO
     X_final = _best_flip(obs, masked, obj, X_final, box, config)

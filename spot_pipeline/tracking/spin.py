@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from spot_pipeline.camera import EDGE_ON_DEG, facing
 from spot_pipeline.geometry import invert
 from spot_pipeline.render import crop_intrinsics, square_box
 from spot_pipeline.tracking.model import Axis, Observation, TrackedObject
@@ -40,6 +43,20 @@ MIN_DIFFERING = 0.02  # of the pose's rendered pixels: fewer differing, and the 
 # shape as it was (a box turned round): its silhouette differs only by the scan's errors and cannot judge it.
 SAME_SHAPE_M = 0.005
 DEPTH_SLACK = 0.02  # on the fine score, a turn chosen by its silhouette may fit the depth this much worse
+# The pose's turn is seen when every turn at least this far from it that shows differently is less likely.
+EVIDENT_TURN_DEG = 45.0
+
+
+@dataclass
+class SpinCheck:
+    """What one look at the turns about an object's near-symmetry axis found."""
+
+    X_CO: np.ndarray | None  # a turned pose that explains the view clearly better, or None
+    turn: int  # which of the turns it is (1 … steps - 1), 0 for none
+    # Whether the view shows the pose's turn: every turn a quarter-turn or more away that would show
+    # differently (a handle elsewhere) has a clearly less likely silhouette. A mug with its handle
+    # hidden behind it does not.
+    evident: bool = False
 
 
 def _colour_agrees(rendered: np.ndarray, observed: np.ndarray, at_depth: np.ndarray) -> np.ndarray:
@@ -60,11 +77,13 @@ def _scores(obs: Observation, obj: TrackedObject, candidates: np.ndarray, box, c
     at the right depth and colour, less the share of its pixels where background shows far behind.
 
     The object's observed pixels are those at a depth and colour that some turn renders there, so a
-    hand over the handle (wrong colour) or the table (wrong depth) count for no turn.
+    hand over the handle (wrong colour) or the table (wrong depth) count for no turn. Depth on a ramp
+    smoothed over an edge counts for none either: a thin handle's depth is mostly such a ramp into
+    the table behind it, and read as measured it says background where the handle is.
     """
     K_crop = crop_intrinsics(obs.K, box, (cells, cells))
     rendered = obj.renderer.render(K_crop, candidates, (cells, cells), colours=obs.rgb is not None)
-    depth_o = sample_crop(obs.depth, box, cells)
+    depth_o = sample_crop(np.where(facing(obs.depth, obs.K, EDGE_ON_DEG), obs.depth, 0.0), box, cells)
     seen = rendered.depth > 0  # (B, H, W)
     if not seen.any():
         return np.zeros(len(candidates))
@@ -97,12 +116,12 @@ def best_spin(
     finalists: int = 3,
     margin: float = 0.12,
     refine_config: RefineConfig | None = None,
-) -> tuple[np.ndarray | None, int]:
-    """A turned pose that explains the view clearly better than X_CO and which turn it is (1 … steps-1),
-    or (None, 0). Every turn is scored as it is; the best few are refined and scored again finer."""
+) -> SpinCheck:
+    """A turned pose that explains the view clearly better than X_CO, if any, and whether the view
+    shows X_CO's turn. Every turn is scored as it is; the best few are refined and scored again finer."""
     box = obj.box(obs.K, X_CO, pad=0.15)
     if box is None:
-        return None, 0
+        return SpinCheck(None, 0)
     box = square_box(box)
     candidates = spun(X_CO, axis, np.arange(steps) * 2 * np.pi / steps)
     # A body of revolution turned in place needs no refit to be scored.
@@ -111,19 +130,28 @@ def best_spin(
     # A turn that shows a thin part where the image does may fit the depth no better than others: the
     # turns whose silhouettes are likelier than the pose's join the finalists.
     gains = _silhouette_gains(obs, obj, candidates, box, COARSE_CELLS)
+    evident = _evident(gains)
     order += [int(k) for k in np.argsort(-gains) if k not in order and gains[k] > 0][:finalists]
     full = refine_config or RefineConfig(renders=2, iterations=3, window_px=(3, 2, 1))
     final = np.stack([candidates[0]] + [refine(obs, obj, candidates[k], full).X_CO for k in order[1:]])
     second = _scores(obs, obj, final, box, FINE_CELLS)
     winner = int(np.argmax(second))
     if winner != 0 and second[winner] >= second[0] + margin:
-        return final[winner], order[winner]
+        return SpinCheck(final[winner], order[winner])
     gains = _silhouette_gains(obs, obj, final, box, FINE_CELLS)
     gains[second < second[0] - DEPTH_SLACK] = -np.inf
     winner = int(np.argmax(gains))
     if winner == 0 or gains[winner] < REGION_GAIN:
-        return None, 0
-    return final[winner], order[winner]
+        return SpinCheck(None, 0, evident)
+    return SpinCheck(final[winner], order[winner])
+
+
+def _evident(gains: np.ndarray) -> bool:
+    """Whether the silhouette gains (steps,) of the turns round the pose show its turn (`SpinCheck`)."""
+    steps = len(gains)
+    away = np.minimum(np.arange(steps), steps - np.arange(steps)) * 360.0 / steps >= EVIDENT_TURN_DEG
+    shown = away & (gains != 0)  # a turn whose silhouette hardly differs says nothing
+    return bool(shown.sum() >= away.sum() / 2 and np.all(gains[shown] <= -REGION_GAIN))
 
 
 def _silhouette_gains(

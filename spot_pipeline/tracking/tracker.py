@@ -18,7 +18,7 @@ from spot_pipeline.tracking.reference import Reference
 from spot_pipeline.tracking.refine import RefineConfig, refine
 from spot_pipeline.tracking.register import register
 from spot_pipeline.tracking.score import confidence, score_poses
-from spot_pipeline.tracking.spin import best_spin, turn_gain
+from spot_pipeline.tracking.spin import best_spin, spun, turn_gain
 
 TRACKED, LOST, REINIT = "tracked", "lost", "reinit"
 SAME_START_M = 0.002  # refinements started this close end in the same place: one is enough
@@ -36,6 +36,9 @@ class TrackStep:
     carried: bool = False  # lost from view, the pose follows the hand that holds it
     # (n, X_WO): the n frames before this one were the hand leaving, not the object: it stayed at X_WO
     retract: tuple[int, np.ndarray] | None = None
+    # (n, X_OO'): the n frames before this one had the object turned about its near-symmetry axis the
+    # way this frame found out (a mug's handle first seen): their poses are X_CO · X_OO'
+    turn_back: tuple[int, np.ndarray] | None = None
 
 
 def _perturbations(seed: int = 0) -> list[np.ndarray]:
@@ -72,6 +75,10 @@ class ObjectTracker:
         self.wait = self.config.search_every
         self.colours = colour_histogram(obj)
         self.pending_turn = 0
+        # The first frame whose turn about the near-symmetry axis nothing has shown since: a turn found
+        # later was already wrong there. A re-detection, a turn taken or a view that shows the turn
+        # moves it on.
+        self.unshown_since = 0
         self.last_seen = self.history[-1]
         self.frames = 0
         self.perturbations = _perturbations()
@@ -181,7 +188,15 @@ class ObjectTracker:
         for offset in self.perturbations:
             candidate = refine(obs, self.obj, X_CO @ offset, cheap).X_CO
             fit, judged, _ = self._judge(obs, candidate, strict=True)
-            if judged and fit > best_fit and self._colours_hold(obs, candidate, X_CW):
+            # Depth alone is fooled by whatever surface lies near the held pose (the table under a plant
+            # the hand lifted away): what is taken back must show the object's colours, as a re-detection
+            # must.
+            if (
+                judged
+                and fit > best_fit
+                and self._colours_hold(obs, candidate, X_CW)
+                and self._colours_agree(obs, candidate)
+            ):
                 best, best_fit = candidate, fit
         recover = self.reference.share(self.config.recover)
         if best_fit < recover:
@@ -220,6 +235,7 @@ class ObjectTracker:
         elif self.carry is not None:
             carried = self._carry_on(obs, X_WC)
         retract, self.retract = self.retract, None
+        turn_back = None
         X_CO_pred = X_CW @ self._predict()
         if self.status == LOST and self.hidden and (self.lost_frames + 1) % config.search_every_max:
             # Lost behind something nearer: only a look at the held pose until it may be seen again
@@ -271,19 +287,22 @@ class ObjectTracker:
             status = TRACKED
             spin_due = config.spin_every and self.frames % config.spin_every == 0 and not self.obj.symmetric_z
             if spin_due and fit >= recover:
-                turned, turn = best_spin(obs, self.obj, X_CO, self.obj.spin_axis)
+                check = best_spin(obs, self.obj, X_CO, self.obj.spin_axis)
+                turn, steps = check.turn, 24
                 # A turn is taken only when two checks in a row agree on it (a passing hand can fool one).
-                steps = 24
                 gap = (turn - self.pending_turn + steps // 2) % steps - steps // 2
                 confirmed = turn != 0 and self.pending_turn != 0 and abs(gap) <= 1
                 self.pending_turn = 0 if confirmed else turn
+                if check.evident:
+                    self.unshown_since = self.frames - 1
                 if confirmed:
-                    X_turned = refine(obs, self.obj, turned, config.refine).X_CO
+                    X_turned = refine(obs, self.obj, check.X_CO, config.refine).X_CO
                     fit_turned, judged_turned, rendered_turned = self._judge(obs, X_turned)
                     gain = turn_gain(obs, self.obj, X_CO, X_turned)  # refined, it must still explain more
                     if judged_turned and fit_turned >= lose and gain > 0:
                         X_CO, fit, judged, rendered = X_turned, fit_turned, judged_turned, rendered_turned
                         reported_visible = self.visible
+                        turn_back = self._turn_back(turn * 2 * np.pi / steps)
         elif self.status == LOST and judged and fit >= recover and self._colours_hold(obs, X_CO, X_CW):
             status = REINIT
         else:
@@ -331,7 +350,17 @@ class ObjectTracker:
                     self.moving_frame = self.frames
         # After a re-initialisation the jump from the held pose is no motion to carry forward.
         self.history = [X_WO] if status == REINIT else [*self.history[-1:], X_WO]
-        return TrackStep(X_CO, X_WO, float(fit if judged else 0.0), status, rendered, carried, retract)
+        if status == REINIT:
+            self.unshown_since = self.frames - 1
+        return TrackStep(
+            X_CO, X_WO, float(fit if judged else 0.0), status, rendered, carried, retract, turn_back
+        )
+
+    def _turn_back(self, angle: float) -> tuple[int, np.ndarray] | None:
+        """(n, X_OO'): the turn by `angle` about the axis for the frames since the turn was last shown,
+        which tracked the same wrong turn (a body of revolution's turn is not seen in its shape)."""
+        count, self.unshown_since = self.frames - 1 - self.unshown_since, self.frames - 1
+        return (count, spun(np.eye(4), self.obj.spin_axis, np.array([angle]))[0]) if count > 0 else None
 
     def _note_grip(self, obs: Observation, X_WC: np.ndarray, X_CO: np.ndarray, rendered: np.ndarray) -> None:
         """Remember where a hand covers the tracked object (its median point, in the object frame)."""
