@@ -449,6 +449,9 @@ def bench(
     workdir: Path | None = typer.Option(
         None, "--workdir", help="track/export/train: keep the demos here, reused next run."
     ),
+    scenarios: str | None = typer.Option(
+        None, "--scenarios", help="reconstruct: comma-separated scenarios (default: all)."
+    ),
 ) -> None:
     """Run a benchmark and print its JSON result."""
     if name not in BENCHMARKS:
@@ -470,9 +473,17 @@ def bench(
 
         result = bench_ingest()
     elif name == "reconstruct":
-        from spot_pipeline.bench.reconstruct import bench_reconstruct
+        from spot_pipeline.bench.reconstruct import SCENARIOS, bench_reconstruct
+        from spot_pipeline.bench.reconstruct import table as reconstruct_table
 
-        result = bench_reconstruct()
+        chosen = scenarios.split(",") if scenarios else list(SCENARIOS)
+        unknown = [s for s in chosen if s not in SCENARIOS]
+        if unknown:
+            raise InputError(
+                None, f"--scenarios {scenarios}: unknown {', '.join(unknown)} (known: {', '.join(SCENARIOS)})"
+            )
+        result = bench_reconstruct(scenarios=chosen)
+        Console(stderr=True).print(reconstruct_table(result))
     elif name == "segment":
         from spot_pipeline.bench.segment import bench_segment
 

@@ -30,7 +30,8 @@ REALISM = "phone"  # the scans as a phone records them (SynthConfig's default, s
 def bench_reconstruct(scan_frames: int = 60, seed: int = 0, scenarios: list[str] | None = None) -> dict:
     """Chamfer, size ratio, watertightness, seconds and peak memory per object and scenario."""
     results = []
-    for scenario in scenarios or list(SCENARIOS):
+    scenarios = scenarios or list(SCENARIOS)
+    for scenario in scenarios:
         spec = dict(SCENARIOS[scenario])
         overrides = spec.pop("overrides", None)
         tasks = spec.pop("tasks", [*TASKS, *YCB_PAIRS])
@@ -50,7 +51,7 @@ def bench_reconstruct(scan_frames: int = 60, seed: int = 0, scenarios: list[str]
         "benchmark": "reconstruct",
         "scan_frames": scan_frames,
         "realism": REALISM,
-        "scenarios": SCENARIOS,
+        "scenarios": {name: SCENARIOS[name] for name in scenarios},
         "objects": results,
     }
 
