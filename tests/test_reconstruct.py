@@ -29,9 +29,15 @@ def scan_folder(request, tmp_path_factory) -> Path:
     return _scan_folder(tmp_path_factory.mktemp(f"scans-{request.param}"), realism=request.param)
 
 
-# Extent error as a share of the object's size. The phone's LiDAR smooths depth edges outwards, and
-# the fused footprint grows by a few millimetres (the coaster: 4 mm of 110); the Chamfer bound holds.
-SIZE_ERROR = {"none": 0.02, "phone": 0.05}
+def _size_bound(realism: str, voxel: float, size: float) -> float:
+    """The extent error allowed, as a share of the object's size.
+
+    Without the phone's effects the extents are right to the fusion's resolution: a voxel layer more
+    or less on either side (a mug's rim, seen edge-on, decides by one layer from run to run). The
+    phone's LiDAR smooths depth edges outwards, and the fused footprint grows by a few millimetres
+    (the coaster: 4 mm of 110). The Chamfer bound holds for both.
+    """
+    return 2 * voxel / size if realism == "none" else 0.05
 
 
 def _reconstruct(
@@ -77,7 +83,9 @@ def test_scanned_meshes_match_ground_truth(scan_folder):
         assert mesh.is_watertight, name
         distance, size_error = _errors(scan_folder, name, mesh, info)
         assert distance < 0.003, (name, distance)
-        assert np.all(size_error < SIZE_ERROR[realism]), (name, size_error)
+        size = trimesh.load(scan_folder / "gt" / "meshes" / f"{name}.ply").extents.max()
+        bound = _size_bound(realism, info["voxel_m"], size)
+        assert np.all(size_error < bound), (name, size_error, bound)
         assert info["pose_refinement"]["object_mean_mm"] > 0
         assert (scan_folder / "spot-out" / "meshes" / f"{name}.ply").is_file()
 
