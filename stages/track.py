@@ -210,12 +210,9 @@ def _take_back(rows: list[dict], role: str, count: int, X_WO: np.ndarray) -> Non
     """Put the last `count` rows of a role at the world pose X_WO, no longer carried: they followed a
     hand that had let go."""
     mine = [r for r in rows if r["role"] == role][-count:] if count > 0 else []
-    wq, wt = pose_to_quat(X_WO)
     for row in mine:
         X_WC = _pose_of(row, "w") @ invert(_pose_of(row, ""))
-        q, t = pose_to_quat(invert(X_WC) @ X_WO)
-        row.update(zip(POSE_COLUMNS, [*t, *q], strict=True))
-        row.update(zip(("w" + c for c in POSE_COLUMNS), [*wt, *wq], strict=True))
+        _set_poses(row, invert(X_WC) @ X_WO, X_WO)
         row["carried"] = False
 
 
@@ -233,13 +230,18 @@ def _turn_back(
     again: those frames tracked it turned the wrong way about its near-symmetry axis."""
     mine = [r for r in rows if r["role"] == role][-count:]
     for row, k in zip(mine, range(len(masks) - len(mine), len(masks)), strict=True):
-        X_CO, X_WO = _pose_of(row, "") @ X_OT, _pose_of(row, "w") @ X_OT
-        q, t = pose_to_quat(X_CO)
-        wq, wt = pose_to_quat(X_WO)
-        row.update(zip(POSE_COLUMNS, [*t, *q], strict=True))
-        row.update(zip(("w" + c for c in POSE_COLUMNS), [*wt, *wq], strict=True))
+        X_CO = _pose_of(row, "") @ X_OT
+        _set_poses(row, X_CO, _pose_of(row, "w") @ X_OT)
         rendered = obj.render_in_image(K, X_CO, size)
         masks[k] = np.packbits(rendered > 0, axis=-1)
+
+
+def _set_poses(row: dict, X_CO: np.ndarray, X_WO: np.ndarray) -> None:
+    """Write a row's camera-frame and world poses (quaternion and translation columns)."""
+    q, t = pose_to_quat(X_CO)
+    wq, wt = pose_to_quat(X_WO)
+    row.update(zip(POSE_COLUMNS, [*t, *q], strict=True))
+    row.update(zip(("w" + c for c in POSE_COLUMNS), [*wt, *wq], strict=True))
 
 
 def _pose_of(row: dict, prefix: str) -> np.ndarray:
@@ -250,11 +252,8 @@ def _pose_of(row: dict, prefix: str) -> np.ndarray:
 
 
 def _row(frame, role: str, name: str, step) -> dict:
-    q, t = pose_to_quat(step.X_CO)
-    wq, wt = pose_to_quat(step.X_WO)
     row = {"frame_index": frame.index, "timestamp": frame.timestamp, "role": role, "object": name}
-    row.update(zip(POSE_COLUMNS, [*t, *q], strict=True))
-    row.update(zip(("w" + c for c in POSE_COLUMNS), [*wt, *wq], strict=True))
+    _set_poses(row, step.X_CO, step.X_WO)
     row.update(confidence=float(step.confidence), status=step.status, carried=bool(step.carried))
     return row
 

@@ -310,7 +310,7 @@ def table(result: dict) -> str:
             " and (whole) over all of it:",
             "",
             RECONSTRUCTION_HEADER,
-            "|---|---|---|---|---|---|---|---|---|",
+            "|" + "---|" * (RECONSTRUCTION_HEADER.count("|") - 1),
         ]
         lines += [f"| {r['task']} | {reconstruction_cells(r)} |" for r in result["reconstructions"]]
     return "\n".join(lines)

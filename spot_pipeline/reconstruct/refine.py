@@ -42,7 +42,7 @@ def _solve_correction(
     information (6, 6) the matches hold on a twist about the origin, in open3d's convention (summed
     over the matches, the noise left out): none along a motion that slides the surface along itself."""
     twist = np.zeros(6)
-    information = np.zeros((6, 6))
+    matches = None  # the last iteration's (points, normals, weights)
     prior = np.diag([1 / prior_rad**2] * 3 + [1 / prior_m**2] * 3)
     for _ in range(iterations):
         R = Rotation.from_rotvec(twist[:3]).as_matrix()
@@ -56,15 +56,19 @@ def _solve_correction(
         p, q, n = moved[ok], model_points[index[ok]], normals[index[ok]]
         residual = np.einsum("ij,ij->i", n, p - q)
         weight = np.minimum(1.0, 1.5 * noise / np.maximum(np.abs(residual), 1e-12))  # Huber
+        matches = (p, n, weight)
         J = np.c_[np.cross(p - centre, n), n]  # (M, 6)
-        J_origin = np.c_[np.cross(p, n), n]
-        information = (J_origin * weight[:, None]).T @ J_origin
         H = (J * weight[:, None]).T @ J / noise**2 + prior
         g = (J * weight[:, None]).T @ residual / noise**2 + prior @ twist
         step = -np.linalg.solve(H, g)
         twist += step
         if np.linalg.norm(step[:3]) < 1e-6 and np.linalg.norm(step[3:]) < 1e-6:
             break
+    information = np.zeros((6, 6))
+    if matches is not None:
+        p, n, weight = matches
+        J_origin = np.c_[np.cross(p, n), n]
+        information = (J_origin * weight[:, None]).T @ J_origin
     return twist, information
 
 

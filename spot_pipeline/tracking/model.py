@@ -11,6 +11,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from spot_pipeline.camera import EDGE_ON_DEG, facing
 from spot_pipeline.render import MeshRenderer, crop_intrinsics, pixel_rays, square_box
 
 
@@ -31,6 +32,11 @@ class Observation:
             np.float32
         )  # (H, W, 3)
         self.valid = self.depth > 0
+
+    @cached_property
+    def surface_depth(self) -> np.ndarray:
+        """(H, W) the depth where it measures a surface: 0 on the ramps a phone smooths over outlines."""
+        return np.where(facing(self.depth, self.K, EDGE_ON_DEG), self.depth, 0.0)
 
     def behind_others(self, points_C: np.ndarray) -> np.ndarray:
         """(M,) bool: which camera-frame points (M, 3) another tracked object, rendered nearer, hides."""

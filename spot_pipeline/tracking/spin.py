@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from spot_pipeline.camera import EDGE_ON_DEG, facing
 from spot_pipeline.geometry import invert
 from spot_pipeline.render import crop_intrinsics, square_box
 from spot_pipeline.tracking.model import Axis, Observation, TrackedObject
@@ -83,7 +82,7 @@ def _scores(obs: Observation, obj: TrackedObject, candidates: np.ndarray, box, c
     """
     K_crop = crop_intrinsics(obs.K, box, (cells, cells))
     rendered = obj.renderer.render(K_crop, candidates, (cells, cells), colours=obs.rgb is not None)
-    depth_o = sample_crop(np.where(facing(obs.depth, obs.K, EDGE_ON_DEG), obs.depth, 0.0), box, cells)
+    depth_o = sample_crop(obs.surface_depth, box, cells)
     seen = rendered.depth > 0  # (B, H, W)
     if not seen.any():
         return np.zeros(len(candidates))
